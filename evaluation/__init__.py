@@ -1,0 +1,1 @@
+"""Matching, homography metrics, benchmarks and the demo (numpy/OpenCV; matplotlib where noted)."""

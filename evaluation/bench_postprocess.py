@@ -1,0 +1,112 @@
+"""Benchmark of the post-processing against the original demo's algorithm, in the same run.
+
+Real network outputs (default weights, a real image) are post-processed over and over by
+the reference (runtime/reference.py), by ``ps`` and by ``ps-sparse``, in alternating rounds so
+that machine noise hits all three alike; medians after warm-up, single-threaded OpenCV.
+"""
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from typing import Dict, List
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ..runtime.postprocess import PostprocessConfig, postprocess
+from ..runtime.reference import reference_postprocess
+
+
+@dataclass
+class BenchResult:
+    image: str
+    height: int
+    width: int
+    repeats: int
+    keypoints: int
+    cells_evaluated: float
+    median_ms: Dict[str, float]
+    stage_ms: Dict[str, Dict[str, float]]
+    speedup: Dict[str, float]
+    identical: Dict[str, bool]
+
+    def to_dict(self):
+        return asdict(self)
+
+
+def network_outputs(image_path, height: int, width: int, weights=None):
+    """NHWC raw heads of the torch FP32 network on ``image_path`` fitted to HxW."""
+    from ..runtime.backends import TorchBackend
+    from ..runtime.io import read_image
+    from ..runtime.preprocess import float_input, preprocess
+    from .homography import fit_image
+
+    image, _ = fit_image(read_image(image_path), height, width)
+    return TorchBackend(weights).run(float_input(preprocess(image).image))
+
+
+def run_bench(outputs, image_name: str, repeats: int = 10, rounds: int = 5, warmup: int = 2,
+              max_keypoints: int = 1000) -> BenchResult:
+    """Time reference, ps and ps-sparse on the same outputs; check that they agree.
+
+    Each round runs every implementation ``warmup + repeats`` times in a row (the first
+    ``warmup`` untimed); rounds alternate so that slow drifts of the machine hit all alike.
+    """
+    semi, desc = outputs["semi"], outputs["desc"]
+    configs = {m: PostprocessConfig(softmax=m, max_keypoints=max_keypoints) for m in ("ps", "ps-sparse")}
+    runs = {
+        "reference": lambda: reference_postprocess(semi[0], desc[0], max_keypoints=max_keypoints),
+        "ps": lambda: postprocess(outputs, {}, configs["ps"]),
+        "ps-sparse": lambda: postprocess(outputs, {}, configs["ps-sparse"]),
+    }
+    times: Dict[str, List[float]] = {k: [] for k in runs}
+    stages: Dict[str, Dict[str, List[float]]] = {"ps": {}, "ps-sparse": {}}
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for _ in tqdm(range(rounds), desc="bench postprocess", unit="round"):
+            for name, fn in runs.items():
+                for i in range(warmup + repeats):
+                    t0 = time.perf_counter()
+                    result = fn()
+                    elapsed = time.perf_counter() - t0
+                    if i < warmup:
+                        continue
+                    times[name].append(elapsed)
+                    for stage, value in (result.timings.items() if name in stages else ()):
+                        stages[name].setdefault(stage, []).append(value)
+    finally:
+        cv2.setNumThreads(threads)
+    ref = runs["reference"]()
+    dets = {m: runs[m]() for m in configs}
+    identical = {
+        m: bool(np.array_equal(d.keypoints, ref[0]) and np.allclose(d.scores, ref[1], rtol=1e-5, atol=1e-7)
+                and np.allclose(d.descriptors, ref[2], atol=1e-5))
+        for m, d in dets.items()
+    }
+    identical["ps-sparse == ps"] = bool(np.array_equal(dets["ps"].keypoints, dets["ps-sparse"].keypoints)
+                                        and np.array_equal(dets["ps"].scores, dets["ps-sparse"].scores))
+    median = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    return BenchResult(
+        image=image_name, height=int(semi.shape[1] * 8), width=int(semi.shape[2] * 8), repeats=repeats * rounds,
+        keypoints=len(ref[0]), cells_evaluated=dets["ps-sparse"].cells_evaluated, median_ms=median,
+        stage_ms={m: {s: 1e3 * statistics.median(v) for s, v in st.items()} for m, st in stages.items()},
+        speedup={m: median["reference"] / median[m] for m in configs},
+        identical=identical,
+    )
+
+
+def format_table(result: BenchResult) -> str:
+    lines = [
+        f"post-processing at {result.height}x{result.width}, {result.keypoints} keypoints, "
+        f"median of {result.repeats} runs ({result.image})",
+        f"{'implementation':<14} {'median ms':>10} {'speed-up':>9}  softmax / nms / descriptors ms",
+        f"{'reference':<14} {result.median_ms['reference']:>10.2f} {1.0:>8.1f}x",
+    ]
+    for m in ("ps", "ps-sparse"):
+        st = result.stage_ms[m]
+        lines.append(f"{m:<14} {result.median_ms[m]:>10.2f} {result.speedup[m]:>8.1f}x  "
+                     f"{st['softmax']:.2f} / {st['nms']:.2f} / {st['descriptors']:.2f}")
+    lines.append(f"ps-sparse evaluated {100 * result.cells_evaluated:.1f} % of the cells; identical results: "
+                 + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in result.identical.items()))
+    return "\n".join(lines)

@@ -1,0 +1,87 @@
+"""The demo: default weights, the bundled boat pair with its ground truth, detection, matching,
+a printed table and a picture of the matches."""
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from ..runtime.errors import SuperPointDpuError
+from ..runtime.io import read_image, write_image_atomic, write_json_atomic
+from ..runtime.pipeline import SuperPoint
+from .data import sample_path
+from .drawing import draw_matches
+from .homography import match_errors, read_homography
+from .matching import match_descriptors
+
+RUNS = (("torch", "ps"), ("onnx", "ps"), ("onnx", "ps-sparse"))
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
+
+
+def find_image(folder: Path, stem: str) -> Path:
+    for suffix in IMAGE_SUFFIXES:
+        if (folder / (stem + suffix)).is_file():
+            return folder / (stem + suffix)
+    raise SuperPointDpuError(f"no image {stem}.<png|jpg|ppm|...> in {folder} (expected HPatches layout: 1.*, 2.*, H_1_2)")
+
+
+def match_pair(sp: SuperPoint, image1, image2, h: Optional[np.ndarray]) -> Dict:
+    """Detect in both images, MNN-match, and score against the homography when given."""
+    f1, f2 = sp.detect(image1), sp.detect(image2)
+    matches = match_descriptors(f1.descriptors, f2.descriptors)
+    row = {"keypoints": [len(f1), len(f2)], "matches": len(matches), "features": (f1, f2), "pairs": matches.pairs,
+           "timings_ms": {k: 1e3 * (f1.timings[k] + f2.timings[k]) / 2 for k in f1.timings},
+           "cells_evaluated": (f1.cells_evaluated + f2.cells_evaluated) / 2}
+    if h is not None:
+        errors = match_errors(f1.keypoints, f2.keypoints, matches.pairs, h)
+        row["errors"] = errors
+        for t in (1, 3):
+            row[f"precision@{t}px"] = float(np.mean(errors <= t)) if len(errors) else 0.0
+    return row
+
+
+def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
+    """Run every backend/placement of RUNS on the pair; write demo.json and matches.png to out_dir."""
+    folder = Path(pair_dir) if pair_dir else sample_path("boat_gf")
+    image1, image2 = read_image(find_image(folder, "1")), read_image(find_image(folder, "2"))
+    h_path = folder / "H_1_2"
+    h = read_homography(h_path) if h_path.exists() else None
+    rows: List[Dict] = []
+    backends = {}
+    for backend, softmax in RUNS:
+        if backend not in backends:
+            backends[backend] = SuperPoint(backend, weights=weights).backend
+        sp = SuperPoint(backends[backend], softmax=softmax)
+        sp.detect(image1)  # warm-up: first-call costs (ONNX export, allocations) are not the steady state
+        row = match_pair(sp, image1, image2, h)
+        row.update(backend=backend, softmax=softmax)
+        rows.append(row)
+    out = Path(out_dir)
+    first = rows[0]
+    f1, f2 = first["features"]
+    correct = first["errors"] <= 3.0 if h is not None else None
+    picture = write_image_atomic(out / "matches.png",
+                                 draw_matches(image1, image2, f1.keypoints, f2.keypoints, first["pairs"], correct))
+    weights_info = getattr(backends["torch"], "weights", None)
+    summary = {
+        "pair": str(folder),
+        "weights": None if weights_info is None else {"path": weights_info.path, "sha256": weights_info.sha256,
+                                                      "layout": weights_info.layout},
+        "runs": [{k: v for k, v in r.items() if k not in ("features", "pairs", "errors")} for r in rows],
+        "picture": str(picture),
+    }
+    write_json_atomic(out / "demo.json", summary)
+    return summary
+
+
+def format_demo(summary: Dict) -> str:
+    stages = ("preprocess", "backend", "softmax", "nms", "descriptors", "total")
+    head = (f"{'backend':<7} {'softmax':<10} {'keypoints':>11} {'matches':>7} {'prec@1px':>8} {'prec@3px':>8}  "
+            + " ".join(f"{s[:6]:>7}" for s in stages) + "   (ms per image)")
+    lines = [f"pair: {summary['pair']}", head]
+    for r in summary["runs"]:
+        kp = f"{r['keypoints'][0]}/{r['keypoints'][1]}"
+        p1, p3 = r.get("precision@1px", float("nan")), r.get("precision@3px", float("nan"))
+        lines.append(f"{r['backend']:<7} {r['softmax']:<10} {kp:>11} {r['matches']:>7} {p1:>8.3f} {p3:>8.3f}  "
+                     + " ".join(f"{r['timings_ms'][s]:>7.2f}" for s in stages))
+    lines.append(f"matches drawn in {summary['picture']} (green: within 3 px of the ground truth, red: not)")
+    return "\n".join(lines)

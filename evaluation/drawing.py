@@ -1,0 +1,38 @@
+"""Pictures of keypoints and matches, drawn with OpenCV (no matplotlib needed, runs on the board)."""
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from ..runtime.preprocess import to_grey_float
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    grey = (to_grey_float(image) * 255.0 + 0.5).astype(np.uint8)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+
+
+def draw_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """The image in grey with keypoints as green dots."""
+    canvas = _bgr(image)
+    for x, y in np.round(keypoints).astype(int):
+        cv2.circle(canvas, (int(x), int(y)), 2, (0, 255, 0), -1, cv2.LINE_AA)
+    return canvas
+
+
+def draw_matches(image1, image2, kp1, kp2, pairs, correct: Optional[np.ndarray] = None) -> np.ndarray:
+    """Both images side by side with match lines: green correct, red wrong (blue if unknown)."""
+    a, b = _bgr(image1), _bgr(image2)
+    height = max(a.shape[0], b.shape[0])
+    canvas = np.zeros((height, a.shape[1] + b.shape[1], 3), np.uint8)
+    canvas[:a.shape[0], :a.shape[1]] = a
+    canvas[:b.shape[0], a.shape[1]:] = b
+    shift = np.array([a.shape[1], 0])
+    for k, (i, j) in enumerate(pairs):
+        colour = (255, 128, 0) if correct is None else ((0, 200, 0) if correct[k] else (0, 0, 255))
+        p = tuple(int(v) for v in np.round(kp1[i]))
+        q = tuple(int(v) for v in np.round(kp2[j] + shift))
+        cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, p, 2, colour, -1, cv2.LINE_AA)
+        cv2.circle(canvas, q, 2, colour, -1, cv2.LINE_AA)
+    return canvas

@@ -1,0 +1,62 @@
+"""Reading images and writing results atomically (temp file in the same folder, then rename)."""
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Union
+
+import cv2
+import numpy as np
+
+from .errors import ImageError
+
+PathLike = Union[str, os.PathLike]
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """The image at ``path`` as stored (grey, colour BGR/BGRA, 8 or 16 bit); ImageError if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"image file {path} does not exist")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise ImageError(
+            f"{path} is not an image OpenCV can decode ({data.size} bytes); use PNG, JPEG, PPM/PGM, TIFF or BMP"
+        )
+    return image
+
+
+def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_text_atomic(path: PathLike, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_json_atomic(path: PathLike, obj) -> Path:
+    return write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def write_image_atomic(path: PathLike, image: np.ndarray) -> Path:
+    """Encode ``image`` by the file's extension (PNG, JPEG, ...) and write it atomically."""
+    path = Path(path)
+    ok, encoded = cv2.imencode(path.suffix or ".png", image)
+    if not ok:
+        raise ImageError(f"OpenCV cannot encode an image as {path.suffix!r}; use .png or .jpg")
+    return write_bytes_atomic(path, encoded.tobytes())

@@ -1,0 +1,99 @@
+"""The SuperPoint pipeline: preprocess -> backend -> post-processing -> Features.
+
+The same object runs on a PC (torch, onnxruntime, INT8 emulation) and on the board (DPU);
+only the backend differs. Keypoints come back in the caller's pixel frame.
+"""
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Tuple, Union
+
+import numpy as np
+
+from .errors import ImageError
+from .io import PathLike
+from .postprocess import PostprocessConfig, postprocess
+from .preprocess import float_input, preprocess, quantize_input
+
+
+@dataclass
+class Features:
+    """Keypoints [N, 2] (x, y) in the caller's pixels, scores [N], descriptors [N, 256] or None.
+
+    ``timings`` holds seconds per stage (preprocess, backend, softmax, nms, descriptors, total);
+    ``backend`` and ``softmax`` say what ran where; ``cells_evaluated`` is the fraction of cells
+    whose softmax was computed.
+    """
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: Optional[np.ndarray]
+    image_size: Tuple[int, int]
+    timings: Dict[str, float] = field(default_factory=dict)
+    backend: str = ""
+    softmax: str = "ps"
+    cells_evaluated: float = 1.0
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+class SuperPoint:
+    """Detect SuperPoint keypoints and descriptors with any backend.
+
+    ``backend`` is a backend object or a name ("torch", "onnx"); ``weights`` and ``model``
+    select the weights file and the ONNX model for named backends.
+    """
+
+    def __init__(self, backend: Union[str, object] = "torch", weights: Optional[PathLike] = None,
+                 model: Optional[PathLike] = None, softmax: str = "ps", threshold: float = 0.015,
+                 nms_radius: int = 4, border: int = 4, max_keypoints: Optional[int] = 1000,
+                 descriptors: bool = True):
+        self.config = PostprocessConfig(softmax, threshold, nms_radius, border, max_keypoints)
+        if isinstance(backend, str):
+            from .backends import make_backend
+
+            backend = make_backend(backend, weights=weights, model=model)
+        self.backend = backend
+        self.descriptors = descriptors
+
+    def encode(self, image: np.ndarray) -> np.ndarray:
+        """The backend input for a preprocessed [H, W] image: float32, or int8 with its fix point."""
+        info = self.backend.input
+        if info.dtype == "int8":
+            return quantize_input(image, info.fix_point)
+        return float_input(image)
+
+    def detect(self, image: Union[np.ndarray, PathLike]) -> Features:
+        """Features of one image (array: grey/BGR/BGRA, uint8/uint16/float in [0, 1]; or a path)."""
+        t0 = time.perf_counter()
+        pre = preprocess(image)
+        fixed = getattr(self.backend, "fixed_size", None)
+        if fixed is not None and pre.size != tuple(fixed):
+            raise ImageError(
+                f"the model takes {fixed[0]}x{fixed[1]} (HxW) but the image gives {pre.size[0]}x{pre.size[1]} "
+                f"after cropping to multiples of 8; resize the image or use a model of this size "
+                f"(superpoint-dpu export --height {pre.size[0]} --width {pre.size[1]})"
+            )
+        if float(pre.image.max()) == float(pre.image.min()):
+            return self._no_features(pre, t0)
+        x = self.encode(pre.image)
+        t1 = time.perf_counter()
+        outputs = self.backend.run(x)
+        t2 = time.perf_counter()
+        fix_points = {role: info.fix_point for role, info in self.backend.outputs.items()}
+        det = postprocess(outputs, fix_points, self.config, self.descriptors)
+        keypoints = det.keypoints + np.array(pre.offset, np.float32)
+        timings = {"preprocess": t1 - t0, "backend": t2 - t1, **det.timings}
+        timings["total"] = time.perf_counter() - t0
+        return Features(keypoints, det.scores, det.descriptors, pre.source_size, timings,
+                        getattr(self.backend, "name", type(self.backend).__name__), self.config.softmax,
+                        det.cells_evaluated)
+
+    def _no_features(self, pre, t0: float) -> Features:
+        """A constant image has no features. The network is not run: its response there is an
+        artefact of its biases (the default weights fire a periodic grid on a black frame)."""
+        timings = {k: 0.0 for k in ("backend", "softmax", "nms", "descriptors")}
+        timings["preprocess"] = timings["total"] = time.perf_counter() - t0
+        desc = np.zeros((0, 256), np.float32) if self.descriptors else None
+        return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), desc, pre.source_size, timings,
+                        getattr(self.backend, "name", type(self.backend).__name__), self.config.softmax, 0.0)

@@ -1,0 +1,100 @@
+"""The one preprocessing: any image -> grey float32 in [0, 1], centre-cropped to multiples of 8.
+
+Cropping (not padding) is used: padding would add an artificial edge that the detector fires on.
+The crop is centred and its offset is kept, so keypoints can be returned in the caller's pixel
+frame. Backends with an int8 input get the image quantised by ``quantize_input`` (DPU rounding).
+"""
+from dataclasses import dataclass
+from typing import Optional, Tuple, Union
+
+import cv2
+import numpy as np
+
+from .errors import ImageError
+from .io import PathLike, read_image
+
+CELL = 8
+MIN_SIDE = 16
+
+
+@dataclass(frozen=True)
+class Preprocessed:
+    """The network input [H, W] float32 in [0, 1] and where it sits in the caller's image."""
+
+    image: np.ndarray
+    offset: Tuple[int, int]
+    source_size: Tuple[int, int]
+
+    @property
+    def size(self) -> Tuple[int, int]:
+        return self.image.shape[0], self.image.shape[1]
+
+
+def to_grey_float(image: np.ndarray) -> np.ndarray:
+    """Grey float32 in [0, 1] from grey/BGR/BGRA uint8, uint16 or float-in-[0, 1] arrays."""
+    if not isinstance(image, np.ndarray):
+        raise ImageError(f"expected a numpy array or an image path, got {type(image).__name__}")
+    if image.size == 0:
+        raise ImageError(f"the image is empty (shape {image.shape})")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        if image.dtype not in (np.uint8, np.uint16, np.float32):
+            image = image.astype(np.float32)
+        code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        image = cv2.cvtColor(np.ascontiguousarray(image), code)
+    if image.ndim != 2:
+        raise ImageError(
+            f"expected a grey (H, W) or colour (H, W, 3|4) image, got shape {image.shape}"
+        )
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) * np.float32(1.0 / 255.0)
+    if image.dtype == np.uint16:
+        return image.astype(np.float32) * np.float32(1.0 / 65535.0)
+    if image.dtype in (np.float32, np.float64):
+        if not np.all(np.isfinite(image)) or image.min() < 0.0 or image.max() > 1.0:
+            raise ImageError(
+                f"a float image must hold finite values in [0, 1], got range "
+                f"[{np.nanmin(image):.4g}, {np.nanmax(image):.4g}]; scale it or pass uint8/uint16"
+            )
+        return image.astype(np.float32)
+    raise ImageError(f"unsupported image dtype {image.dtype}; use uint8, uint16 or float in [0, 1]")
+
+
+def crop_window(height: int, width: int, size: Optional[Tuple[int, int]] = None) -> Tuple[int, int, int, int]:
+    """(y0, x0, h, w) of the centred crop to ``size`` (default: the largest multiples of 8)."""
+    if height < MIN_SIDE or width < MIN_SIDE:
+        raise ImageError(
+            f"the image is {height}x{width} pixels (HxW); SuperPoint needs at least "
+            f"{MIN_SIDE}x{MIN_SIDE} (two 8-pixel cells per side)"
+        )
+    h, w = size if size is not None else (height - height % CELL, width - width % CELL)
+    if h % CELL or w % CELL:
+        raise ImageError(f"the network input size {h}x{w} must be a multiple of {CELL} on both sides")
+    if h > height or w > width:
+        raise ImageError(
+            f"the image is {height}x{width} (HxW) but the model needs {h}x{w}; use a larger image, "
+            f"resize it, or use a model exported for this size (superpoint-dpu export --height/--width)"
+        )
+    return (height - h) // 2, (width - w) // 2, h, w
+
+
+def preprocess(image: Union[np.ndarray, PathLike], size: Optional[Tuple[int, int]] = None) -> Preprocessed:
+    """Grey [0, 1] float32 network input, centre-cropped to ``size`` or to multiples of 8."""
+    if not isinstance(image, np.ndarray):
+        image = read_image(image)
+    grey = to_grey_float(image)
+    y0, x0, h, w = crop_window(grey.shape[0], grey.shape[1], size)
+    crop = np.ascontiguousarray(grey[y0:y0 + h, x0:x0 + w])
+    return Preprocessed(crop, (x0, y0), (grey.shape[0], grey.shape[1]))
+
+
+def quantize_input(image: np.ndarray, fix_point: int) -> np.ndarray:
+    """int8 NHWC [1, H, W, 1] as the DPU expects: q = clamp(floor(x * 2**fp + 0.5), -128, 127)."""
+    q = np.floor(image.astype(np.float32) * np.float32(2.0 ** fix_point) + np.float32(0.5))
+    return np.clip(q, -128, 127).astype(np.int8).reshape(1, image.shape[0], image.shape[1], 1)
+
+
+def float_input(image: np.ndarray) -> np.ndarray:
+    """float32 NHWC [1, H, W, 1] for float backends."""
+    return np.ascontiguousarray(image, dtype=np.float32).reshape(1, image.shape[0], image.shape[1], 1)

@@ -1,0 +1,103 @@
+"""Cell softmax on the PS: dense (``ps``) or restricted to cells that can reach the threshold (``ps-sparse``).
+
+For a cell with logits l (64 positions + dustbin d), every probability satisfies
+p_k = e^l_k / sum e^l <= e^l_k / (e^l_d + e^l_k) = 1 / (1 + e^(l_d - l_k)),
+so p_k >= t is only possible if l_k - l_d >= log(t / (1 - t)). Cells failing that test for
+their best position are skipped; every other cell gets exactly the dense computation, so
+both placements give identical keypoints and scores. On int8 logits the test runs in
+integer arithmetic: max_k q_k - q_d >= ceil(log(t / (1 - t)) * 2**fix_point).
+
+The logits are handled channel-major ([65, cells]): reductions over the 65 channels are
+then element-wise passes over contiguous rows, far faster than reducing 65-long rows, and
+the arithmetic of each cell does not depend on which other cells are computed with it.
+"""
+import math
+from typing import Optional, Tuple
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError
+
+DUSTBIN = 64
+# Slack that keeps the skip test conservative against float rounding in the softmax itself.
+_LOGIT_SLACK = 1e-4
+# exp(x) of float32 stays finite (and 65 of them summed) for |x| up to here.
+_EXP_SAFE = 80.0
+
+
+def logit_margin(threshold: float) -> float:
+    """log(t / (1 - t)): the least l_k - l_dustbin with which p_k can reach t."""
+    if not 0.0 < threshold < 1.0:
+        raise ConfigError(f"the detection threshold must lie in (0, 1), got {threshold}")
+    return math.log(threshold / (1.0 - threshold))
+
+
+def channel_major(semi: np.ndarray) -> np.ndarray:
+    """[cells, 65] (NHWC flattened) -> C-contiguous [65, cells], same dtype."""
+    if semi.dtype in (np.int8, np.float32) and semi.shape[0] < 32768:
+        return cv2.transpose(np.ascontiguousarray(semi))
+    return np.ascontiguousarray(semi.T)
+
+
+def softmax_columns(logits: np.ndarray, shift: bool = True) -> np.ndarray:
+    """In-place softmax over axis 0 of a C-contiguous float32 [65, K] array; returns the 64 point rows.
+
+    C order matters: numpy then reduces over axis 0 row by row, so each cell's result does
+    not depend on the other columns (another memory order changes the summation order).
+    ``shift=False`` skips subtracting each cell's maximum, which is safe when no logit can
+    overflow exp (see ``needs_shift``) and saves a pass.
+    """
+    if not logits.flags.c_contiguous:
+        raise ValueError("softmax_columns needs a C-contiguous array")
+    if shift:
+        logits -= logits.max(axis=0)
+    np.exp(logits, out=logits)
+    points = logits[:DUSTBIN]
+    points *= np.float32(1.0) / logits.sum(axis=0)
+    return points
+
+
+def needs_shift(logits: np.ndarray, fix_point: Optional[int]) -> bool:
+    """Whether exp could overflow float32 without the max shift (decided on the whole map, so
+    that dense and sparse computations of a cell are the same arithmetic)."""
+    if logits.dtype == np.int8:
+        return 127.0 * 2.0 ** -(fix_point or 0) > _EXP_SAFE
+    scale = 1.0 if fix_point is None else 2.0 ** -fix_point
+    return not (max(float(logits.max()), -float(logits.min())) * scale <= _EXP_SAFE)
+
+
+def surviving_cells(logits: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
+    """Indices of the cells of channel-major logits [65, K] (int8 or float) that can reach threshold."""
+    margin = logit_margin(threshold)
+    best = logits[:DUSTBIN].max(axis=0)
+    if logits.dtype == np.int8:
+        bound = math.ceil(margin * 2.0 ** fix_point - 1e-6)
+        return np.flatnonzero(best.astype(np.int16) - logits[DUSTBIN].astype(np.int16) >= bound)
+    scale = 1.0 if fix_point is None else 2.0 ** -fix_point
+    return np.flatnonzero((best - logits[DUSTBIN]) * np.float32(scale) >= np.float32(margin - _LOGIT_SLACK))
+
+
+def _to_float(logits: np.ndarray, fix_point: Optional[int], owned: bool) -> np.ndarray:
+    """float32 logits, dequantised with the fix point, that the softmax may overwrite."""
+    out = logits if owned and logits.dtype == np.float32 else logits.astype(np.float32)
+    if fix_point is not None:
+        out *= np.float32(2.0 ** -fix_point)
+    return out
+
+
+def cell_probabilities(semi: np.ndarray, fix_point: Optional[int], threshold: float,
+                       sparse: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """(cells, probs [64, K]): cell indices into the flattened H/8 x W/8 grid and their probabilities.
+
+    ``semi`` is [cells, 65] (int8 with ``fix_point``, or float); dense mode returns every cell,
+    sparse mode only the cells that can hold a point >= threshold.
+    """
+    logits = channel_major(semi)
+    shift = needs_shift(logits, fix_point)
+    if sparse:
+        cells = surviving_cells(logits, fix_point, threshold)
+        rows = _to_float(np.ascontiguousarray(logits[:, cells]), fix_point, owned=True)
+        return cells, softmax_columns(rows, shift)
+    owned = not np.shares_memory(logits, semi)
+    return np.arange(logits.shape[1]), softmax_columns(_to_float(logits, fix_point, owned), shift)

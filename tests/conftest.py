@@ -1,0 +1,46 @@
+"""Shared fixtures: the real default weights, real images, and real network outputs (computed once)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).parent / "data"
+BOAT = DATA / "boat_gf"
+TUM = sorted((DATA / "tum_fr2_desk").glob("*.png"))
+
+
+@pytest.fixture(scope="session")
+def weights_path():
+    from superpoint_dpu.models.weights import default_weights_path
+
+    return default_weights_path()
+
+
+@pytest.fixture(scope="session")
+def torch_backend(weights_path):
+    from superpoint_dpu.runtime.backends import TorchBackend
+
+    return TorchBackend(weights_path)
+
+
+@pytest.fixture(scope="session")
+def real_outputs(torch_backend):
+    """NHWC float heads of the network on two TUM frames (480x640) and a boat crop (200x296)."""
+    from superpoint_dpu.runtime.preprocess import float_input, preprocess
+    from superpoint_dpu.runtime.io import read_image
+
+    images = [read_image(TUM[0]), read_image(TUM[2]), read_image(BOAT / "1.png")[240:440, 300:596]]
+    return [torch_backend.run(float_input(preprocess(im).image)) for im in images]
+
+
+@pytest.fixture(scope="session")
+def boat_features(torch_backend):
+    from superpoint_dpu.runtime.pipeline import SuperPoint
+
+    sp = SuperPoint(torch_backend)
+    return sp.detect(BOAT / "1.png"), sp.detect(BOAT / "2.png")
+
+
+def quantized(array: np.ndarray, fix_point: int) -> np.ndarray:
+    """int8 version of a float tensor on the 2^-fix_point grid (half up, saturated)."""
+    return np.clip(np.floor(array * 2.0 ** fix_point + 0.5), -128, 127).astype(np.int8)

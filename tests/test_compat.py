@@ -1,0 +1,26 @@
+"""Code that the Vitis AI 2.5 docker runs (Python 3.7, PyTorch 1.10) must stay 3.7-compatible."""
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER_SIDE = [ROOT / "models", ROOT / "runtime" / "errors.py", ROOT / "runtime" / "__init__.py",
+               ROOT / "superpoint_dpu" / "__init__.py"]
+
+
+def test_docker_side_code_parses_on_python_3_7():
+    vermin = Path(sys.executable).parent / "vermin"
+    assert vermin.exists(), "vermin is part of the [dev] extra"
+    cmd = [str(vermin), "--target=3.7-", "--violations", "--no-tips", "--eval-annotations",
+           *map(str, DOCKER_SIDE)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_board_side_modules_import_nothing_heavy():
+    code = ("import sys; import superpoint_dpu.runtime.pipeline, superpoint_dpu.runtime.backends, "
+            "superpoint_dpu.evaluation.matching, superpoint_dpu.evaluation.drawing; "
+            "heavy = [m for m in ('torch', 'onnx', 'onnxruntime', 'matplotlib') if m in sys.modules]; "
+            "print(heavy); sys.exit(1 if heavy else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
