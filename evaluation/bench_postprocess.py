@@ -39,9 +39,9 @@ def network_outputs(image_path, height: int, width: int, weights=None):
     from ..runtime.backends import TorchBackend
     from ..runtime.io import read_image
     from ..runtime.preprocess import float_input, preprocess
-    from .homography import fit_image
+    from ..runtime.preprocess import fit_to_size
 
-    image, _ = fit_image(read_image(image_path), height, width)
+    image, _ = fit_to_size(read_image(image_path), height, width)
     return TorchBackend(weights).run(float_input(preprocess(image).image))
 
 

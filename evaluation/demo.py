@@ -5,23 +5,15 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from ..runtime.errors import SuperPointDpuError
 from ..runtime.io import read_image, write_image_atomic, write_json_atomic
 from ..runtime.pipeline import SuperPoint
 from .data import sample_path
 from .drawing import draw_matches
 from .homography import match_errors, read_homography
+from .hpatches import list_pairs
 from .matching import match_descriptors
 
 RUNS = (("torch", "ps"), ("onnx", "ps"), ("onnx", "ps-sparse"))
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
-
-
-def find_image(folder: Path, stem: str) -> Path:
-    for suffix in IMAGE_SUFFIXES:
-        if (folder / (stem + suffix)).is_file():
-            return folder / (stem + suffix)
-    raise SuperPointDpuError(f"no image {stem}.<png|jpg|ppm|...> in {folder} (expected HPatches layout: 1.*, 2.*, H_1_2)")
 
 
 def match_pair(sp: SuperPoint, image1, image2, h: Optional[np.ndarray]) -> Dict:
@@ -42,9 +34,8 @@ def match_pair(sp: SuperPoint, image1, image2, h: Optional[np.ndarray]) -> Dict:
 def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
     """Run every backend/placement of RUNS on the pair; write demo.json and matches.png to out_dir."""
     folder = Path(pair_dir) if pair_dir else sample_path("boat_gf")
-    image1, image2 = read_image(find_image(folder, "1")), read_image(find_image(folder, "2"))
-    h_path = folder / "H_1_2"
-    h = read_homography(h_path) if h_path.exists() else None
+    _, path1, path2, h_path = list_pairs(folder)[0]
+    image1, image2, h = read_image(path1), read_image(path2), read_homography(h_path)
     rows: List[Dict] = []
     backends = {}
     for backend, softmax in RUNS:
@@ -58,7 +49,7 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
     out = Path(out_dir)
     first = rows[0]
     f1, f2 = first["features"]
-    correct = first["errors"] <= 3.0 if h is not None else None
+    correct = first["errors"] <= 3.0
     picture = write_image_atomic(out / "matches.png",
                                  draw_matches(image1, image2, f1.keypoints, f2.keypoints, first["pairs"], correct))
     weights_info = getattr(backends["torch"], "weights", None)

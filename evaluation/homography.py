@@ -48,17 +48,30 @@ def match_precision(kp1, kp2, pairs, h, thresholds: Sequence[float] = (1.0, 3.0)
     return {f"precision@{t:g}px": float(np.mean(errors <= t)) if len(errors) else 0.0 for t in thresholds}
 
 
-def fit_image(image: np.ndarray, height: int, width: int):
-    """(image resized to cover HxW with its aspect ratio kept, then centre-cropped; 3x3 T with x' = T x)."""
+
+def corner_error(h_est: np.ndarray, h_gt: np.ndarray, height: int, width: int) -> float:
+    """Mean distance between the four image corners mapped by the estimate and by the truth."""
+    corners = np.array([[0, 0], [width - 1, 0], [0, height - 1], [width - 1, height - 1]], np.float64)
+    return float(np.mean(np.linalg.norm(warp_points(corners, h_est) - warp_points(corners, h_gt), axis=1)))
+
+
+def estimate_homography(kp1: np.ndarray, kp2: np.ndarray, pairs: np.ndarray, reproj: float = 3.0):
+    """RANSAC homography (cv2.findHomography, threshold 3 px) from matched points, or None."""
     import cv2
 
-    h0, w0 = image.shape[:2]
-    scale = max(height / h0, width / w0)
-    new_h, new_w = max(height, int(round(h0 * scale))), max(width, int(round(w0 * scale)))
-    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    resized = cv2.resize(image, (new_w, new_h), interpolation=interp)
-    y0, x0 = (new_h - height) // 2, (new_w - width) // 2
-    sx, sy = new_w / w0, new_h / h0
-    # Pixel centres at integer coordinates: x' = s (x + 0.5) - 0.5 - offset.
-    t = np.array([[sx, 0, 0.5 * sx - 0.5 - x0], [0, sy, 0.5 * sy - 0.5 - y0], [0, 0, 1]])
-    return np.ascontiguousarray(resized[y0:y0 + height, x0:x0 + width]), t
+    if len(pairs) < 4:
+        return None
+    src = np.asarray(kp1, np.float64)[pairs[:, 0]]
+    dst = np.asarray(kp2, np.float64)[pairs[:, 1]]
+    h, _ = cv2.findHomography(src, dst, cv2.RANSAC, reproj)
+    return h
+
+
+def homography_correctness(kp1, kp2, pairs, h_gt, height: int, width: int,
+                           thresholds: Sequence[float] = (1.0, 3.0, 5.0)) -> Dict[str, float]:
+    """1.0/0.0 per threshold e: is the corner error of the RANSAC estimate <= e (image 1's size)."""
+    h = estimate_homography(kp1, kp2, np.asarray(pairs))
+    err = corner_error(h, h_gt, height, width) if h is not None else float("inf")
+    out = {f"homography@{e:g}px": float(err <= e) for e in thresholds}
+    out["corner_error"] = err
+    return out

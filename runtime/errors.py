@@ -26,6 +26,10 @@ class ModelError(SuperPointDpuError):
     """A model file (ONNX, ...) is not a SuperPoint raw-head model of the expected size."""
 
 
+class XModelError(SuperPointDpuError):
+    """A file is not a readable Vitis AI xmodel (truncated, corrupted, of another kind)."""
+
+
 class BackendError(SuperPointDpuError):
     """A backend cannot run, or cannot provide what was asked of it."""
 

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from .errors import ImageError
+from .fixed_point import float2fix
 from .io import PathLike, read_image
 
 CELL = 8
@@ -91,10 +92,28 @@ def preprocess(image: Union[np.ndarray, PathLike], size: Optional[Tuple[int, int
 
 def quantize_input(image: np.ndarray, fix_point: int) -> np.ndarray:
     """int8 NHWC [1, H, W, 1] as the DPU expects: q = clamp(floor(x * 2**fp + 0.5), -128, 127)."""
-    q = np.floor(image.astype(np.float32) * np.float32(2.0 ** fix_point) + np.float32(0.5))
-    return np.clip(q, -128, 127).astype(np.int8).reshape(1, image.shape[0], image.shape[1], 1)
+    q = float2fix(image.astype(np.float32, copy=False), fix_point, 8, "DPU_ROUND")
+    return q.reshape(1, image.shape[0], image.shape[1], 1)
 
 
 def float_input(image: np.ndarray) -> np.ndarray:
     """float32 NHWC [1, H, W, 1] for float backends."""
     return np.ascontiguousarray(image, dtype=np.float32).reshape(1, image.shape[0], image.shape[1], 1)
+
+
+def fit_to_size(image: np.ndarray, height: int, width: int):
+    """(image resized to cover HxW, aspect ratio kept, then centre-cropped; 3x3 T with x' = T x).
+
+    The evaluation and calibration resize mode: T maps pixel coordinates of the original to
+    the fitted image (pixel centres at integers), so a homography H becomes T2 H T1^-1.
+    """
+    h0, w0 = image.shape[:2]
+    scale = max(height / h0, width / w0)
+    new_h, new_w = max(height, int(round(h0 * scale))), max(width, int(round(w0 * scale)))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    resized = cv2.resize(image, (new_w, new_h), interpolation=interp)
+    y0, x0 = (new_h - height) // 2, (new_w - width) // 2
+    sx, sy = new_w / w0, new_h / h0
+    # Pixel centres at integer coordinates: x' = s (x + 0.5) - 0.5 - offset.
+    t = np.array([[sx, 0, 0.5 * sx - 0.5 - x0], [0, sy, 0.5 * sy - 0.5 - y0], [0, 0, 1]])
+    return np.ascontiguousarray(resized[y0:y0 + height, x0:x0 + width]), t

@@ -1,0 +1,26 @@
+"""Compiled-model side: the xmodel reader and inspector, arch files, the vai_c_xir wrapper.
+
+Names are resolved lazily (PEP 562) so importing one submodule does not import the rest.
+"""
+import importlib
+
+_API = {
+    "read_xmodel": "xmodel",
+    "parse_xmodel": "xmodel",
+    "XModel": "xmodel",
+    "XSubgraph": "xmodel",
+    "XOp": "xmodel",
+    "XTensor": "xmodel",
+    "BOARDS": "inspect_xmodel",
+    "Verdict": "inspect_xmodel",
+    "deployment_verdict": "inspect_xmodel",
+    "format_summary": "inspect_xmodel",
+    "to_json": "inspect_xmodel",
+}
+__all__ = sorted(_API)
+
+
+def __getattr__(name):
+    if name in _API:
+        return getattr(importlib.import_module("." + _API[name], __name__), name)
+    raise AttributeError("module {!r} has no attribute {!r}".format(__name__, name))

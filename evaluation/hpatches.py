@@ -1,0 +1,69 @@
+"""Image pairs with ground-truth homographies in the HPatches layout: SEQ/1.ext ... k.ext, H_1_k.
+
+Reads the real HPatches release unchanged and ``shared/data/homography``. Two input modes:
+``native`` (the image as it is; the pipeline crops to multiples of 8 and keeps the offset, so H
+needs no change) and ``fit`` (resize to cover HxW with the aspect ratio kept, centre crop; H is
+adapted to H' = T2 H T1^-1).
+"""
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, List, Optional, Tuple
+
+import numpy as np
+
+from ..runtime.errors import SuperPointDpuError
+from ..runtime.io import read_image
+from ..runtime.preprocess import fit_to_size
+from .homography import read_homography
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
+
+
+@dataclass
+class HomographyPair:
+    """Two images and H with x2 ~ H x1, after the chosen resize mode."""
+
+    name: str
+    image1: np.ndarray
+    image2: np.ndarray
+    h: np.ndarray
+
+
+def _image(folder: Path, stem: str) -> Optional[Path]:
+    for suffix in IMAGE_SUFFIXES:
+        if (folder / (stem + suffix)).is_file():
+            return folder / (stem + suffix)
+    return None
+
+
+def list_pairs(root) -> List[Tuple[str, Path, Path, Path]]:
+    """(name, image 1, image k, H_1_k) for every sequence folder under ``root`` (or ``root`` itself)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise SuperPointDpuError(f"pairs folder {root} does not exist")
+    folders = [root] if _image(root, "1") else sorted(p for p in root.iterdir() if p.is_dir())
+    pairs = []
+    for folder in folders:
+        first = _image(folder, "1")
+        if first is None:
+            continue
+        for h_file in sorted(folder.glob("H_1_*"), key=lambda p: int(p.name.split("_")[-1])
+                             if p.name.split("_")[-1].isdigit() else 0):
+            k = h_file.name.split("_")[-1]
+            other = _image(folder, k)
+            if other is not None:
+                pairs.append((f"{folder.name}/1-{k}", first, other, h_file))
+    if not pairs:
+        raise SuperPointDpuError(f"no HPatches-style pairs (SEQ/1.*, SEQ/k.*, SEQ/H_1_k) under {root}")
+    return pairs
+
+
+def load_pairs(root, size: Optional[Tuple[int, int]] = None) -> Iterator[HomographyPair]:
+    """The pairs under ``root``; with ``size`` (H, W) each image is fitted to it and H adapted."""
+    for name, p1, p2, h_file in list_pairs(root):
+        im1, im2, h = read_image(p1), read_image(p2), read_homography(h_file)
+        if size is not None:
+            im1, t1 = fit_to_size(im1, *size)
+            im2, t2 = fit_to_size(im2, *size)
+            h = t2 @ h @ np.linalg.inv(t1)
+        yield HomographyPair(name, im1, im2, h / h[2, 2])

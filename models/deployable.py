@@ -1,0 +1,203 @@
+"""The deployable form: SuperPoint rewritten into an exactly equivalent, DPU-friendly graph.
+
+Every quantisation path (amd-quark on the PC, vai_q_pytorch in the Vitis AI docker, Brevitas
+for QAT) starts from this one network, so a fix point means the same tensor everywhere.
+
+The form is a chain of ``conv -> ReLU [-> per-channel add]`` units with max-pools, and two
+heads ending in plain convs (raw ``semi`` and ``desc``). It is reached by exact rewrites only:
+
+* a BatchNorm right after a conv (the heads' last 1x1 convs of the open layout) folds into it;
+* a BatchNorm after a ReLU, y = a * relu(z) + b with a > 0, becomes a * (relu(z) + b / a): the
+  add of b / a stays (a depthwise 1x1 conv with weight 1, which the DPU runs), and a moves into
+  the input channels of the next conv(s) — through max-pool, which commutes with a positive
+  per-channel scale. Zero padding then happens where it did before (a * 0 = 0), so the result
+  is exact everywhere, borders included;
+* cross-layer equalisation (Nagel et al., 2019) rescales output channel k of a conv by 1 / s_k,
+  its add constant by 1 / s_k, and input channel k of the consumers by s_k (ReLU and max-pool
+  are positively homogeneous), equalising weight ranges across layer pairs.
+
+Runs on Python 3.7 / PyTorch 1.10 (the Vitis AI 2.5 docker quantises this module).
+"""
+from collections import OrderedDict
+from typing import Dict, List, Optional, Tuple
+
+import torch
+from torch import nn
+
+from ..runtime.errors import ModelError
+from .superpoint import MagicLeapSuperPoint, OpenSuperPoint
+
+BACKBONE = ("conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b")
+POOL_AFTER = ("conv1b", "conv2b", "conv3b")
+HEADS = (("convPa", "convPb"), ("convDa", "convDb"))
+
+
+class ChannelAdd(nn.Conv2d):
+    """x + c per channel, as a depthwise 1x1 conv with weight 1 (a DPU op; exact in int8)."""
+
+    def __init__(self, constant: torch.Tensor):
+        channels = constant.numel()
+        super().__init__(channels, channels, 1, groups=channels, bias=True)
+        with torch.no_grad():
+            self.weight.fill_(1.0)
+            self.bias.copy_(constant.reshape(-1))
+
+
+class DeployableSuperPoint(nn.Module):
+    """conv -> ReLU [-> add] units, max-pools after conv1b/2b/3b, heads Pa->Pb and Da->Db.
+
+    Output: (semi [B, 65, H/8, W/8], desc [B, 256, H/8, W/8]), like the source network.
+    ``adds`` holds the per-channel add after the ReLU of each unit that has one.
+    """
+
+    layout = "deployable"
+
+    def __init__(self, convs: Dict[str, nn.Conv2d], adds: Dict[str, torch.Tensor]):
+        super().__init__()
+        self.convs = nn.ModuleDict(OrderedDict((k, convs[k]) for k in BACKBONE + HEADS[0] + HEADS[1]))
+        self.adds = nn.ModuleDict(OrderedDict((k, ChannelAdd(v)) for k, v in adds.items()))
+        self.relu = nn.ReLU(inplace=False)
+        self.pool = nn.MaxPool2d(kernel_size=2, stride=2)
+
+    def unit(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        x = self.relu(self.convs[name](x))
+        if name in self.adds:
+            x = self.adds[name](x)
+        return x
+
+    def forward(self, image: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        x = image
+        for name in BACKBONE:
+            x = self.unit(name, x)
+            if name in POOL_AFTER:
+                x = self.pool(x)
+        semi = self.convs["convPb"](self.unit("convPa", x))
+        desc = self.convs["convDb"](self.unit("convDa", x))
+        return semi, desc
+
+
+def _copy_conv(conv: nn.Conv2d) -> nn.Conv2d:
+    new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, padding=conv.padding, bias=True)
+    with torch.no_grad():
+        new.weight.copy_(conv.weight.detach().double())
+        new.bias.copy_(conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels))
+    return new.double()
+
+
+def _bn_affine(bn: nn.BatchNorm2d) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(a, b) with bn(x) = a * x + b per channel, in float64."""
+    a = bn.weight.detach().double() / torch.sqrt(bn.running_var.detach().double() + bn.eps)
+    return a, bn.bias.detach().double() - a * bn.running_mean.detach().double()
+
+
+def consumers(name: str) -> List[str]:
+    """The convs that read the output of unit ``name``."""
+    if name == BACKBONE[-1]:
+        return [HEADS[0][0], HEADS[1][0]]
+    if name in BACKBONE:
+        return [BACKBONE[BACKBONE.index(name) + 1]]
+    return [head for first, head in HEADS if first == name]
+
+
+def _from_magicleap(net: MagicLeapSuperPoint):
+    return {k: _copy_conv(getattr(net, k)) for k in BACKBONE + HEADS[0] + HEADS[1]}, {}
+
+
+def _from_open(net: OpenSuperPoint):
+    """Convs and adds of the open layout after the exact BatchNorm rewrites."""
+    blocks = [b for stage in net.backbone for b in stage if not isinstance(b, nn.MaxPool2d)]
+    blocks += [net.detector[0], net.descriptor[0], net.detector[1], net.descriptor[1]]
+    names = list(BACKBONE) + ["convPa", "convDa", "convPb", "convDb"]
+    convs, adds, scales = {}, {}, {}
+    for name, block in zip(names, blocks):
+        conv = _copy_conv(block.conv)
+        a, b = _bn_affine(block.bn)
+        if isinstance(block.activation, nn.Identity):  # conv -> BN: fold
+            with torch.no_grad():
+                conv.weight.mul_(a.view(-1, 1, 1, 1))
+                conv.bias.copy_(a * conv.bias + b)
+        else:  # conv -> ReLU -> BN: keep b / a as an add, move a to the consumers
+            if not bool((a > 0).all()):
+                bad = [int(i) for i in torch.nonzero(a <= 0).flatten()[:5]]
+                raise ModelError(
+                    "{}: BatchNorm after ReLU has non-positive scale in channels {}; the exact "
+                    "rewrite needs a > 0 (it commutes with ReLU and max-pool only then)".format(name, bad))
+            adds[name] = b / a
+            scales[name] = a
+        convs[name] = conv
+    for name, a in scales.items():
+        for consumer in consumers(name):
+            with torch.no_grad():
+                convs[consumer].weight.mul_(a.view(1, -1, 1, 1))
+    return convs, adds
+
+
+def equalize(convs: Dict[str, nn.Conv2d], adds: Dict[str, torch.Tensor], iterations: int = 8) -> None:
+    """Cross-layer equalisation in place: per channel, s = sqrt(r_out / r_in) balances the
+    output-channel weight range of a conv against the input-channel range of its consumers."""
+    for _ in range(iterations):
+        for name in BACKBONE + (HEADS[0][0], HEADS[1][0]):
+            producer = convs[name]
+            users = [convs[c] for c in consumers(name)]
+            r_out = producer.weight.detach().abs().amax(dim=(1, 2, 3))
+            r_in = torch.stack([u.weight.detach().abs().amax(dim=(0, 2, 3)) for u in users]).amax(dim=0)
+            s = torch.sqrt(r_out / r_in.clamp_min(1e-12))
+            s = torch.where((r_out > 0) & (r_in > 0), s, torch.ones_like(s))
+            with torch.no_grad():
+                producer.weight.div_(s.view(-1, 1, 1, 1))
+                producer.bias.div_(s)
+                if name in adds:
+                    adds[name] = adds[name] / s
+                for u in users:
+                    u.weight.mul_(s.view(1, -1, 1, 1))
+
+
+def deployable(net: nn.Module, equalization: bool = True, iterations: int = 8) -> DeployableSuperPoint:
+    """The deployable form of a loaded SuperPoint (either layout), in float32 eval mode."""
+    if isinstance(net, DeployableSuperPoint):
+        return net
+    if isinstance(net, OpenSuperPoint):
+        convs, adds = _from_open(net)
+    elif isinstance(net, MagicLeapSuperPoint):
+        convs, adds = _from_magicleap(net)
+    else:
+        raise ModelError("deployable() takes a SuperPoint network from models/, got {}".format(type(net).__name__))
+    if equalization:
+        equalize(convs, adds, iterations)
+    model = DeployableSuperPoint(convs, adds)
+    return model.float().eval()
+
+
+def max_relative_difference(a: nn.Module, b: nn.Module, image: torch.Tensor) -> Dict[str, float]:
+    """max |a - b| / max |a| per head on ``image`` [B, 1, H, W]."""
+    with torch.no_grad():
+        out_a, out_b = a(image), b(image)
+    return {name: float((x - y).abs().max() / x.abs().max().clamp_min(1e-12))
+            for name, x, y in zip(("semi", "desc"), out_a, out_b)}
+
+
+def describe(model: DeployableSuperPoint) -> List[Dict[str, object]]:
+    """Per unit: weight range, and whether an add follows (for reports)."""
+    rows = []
+    for name, conv in model.convs.items():
+        w = conv.weight.detach()
+        row = {"conv": name, "shape": list(w.shape), "weight_absmax": float(w.abs().max()),
+               "add": name in model.adds}
+        if name in model.adds:
+            row["add_absmax"] = float(model.adds[name].bias.detach().abs().max())
+        rows.append(row)
+    return rows
+
+
+def unit_order() -> List[str]:
+    """Conv names in execution order (backbone, then detector head, then descriptor head)."""
+    return list(BACKBONE) + [HEADS[0][0], HEADS[0][1], HEADS[1][0], HEADS[1][1]]
+
+
+def channel_ranges(model: DeployableSuperPoint) -> Dict[str, Optional[float]]:
+    """Ratio of the largest to the smallest output-channel weight range of each conv."""
+    out = {}
+    for name, conv in model.convs.items():
+        r = conv.weight.detach().abs().amax(dim=(1, 2, 3))
+        out[name] = float(r.max() / r[r > 0].min()) if bool((r > 0).any()) else None
+    return out

@@ -1,0 +1,122 @@
+"""INT8 emulation backend: a QDQ ONNX model in onnxruntime, behind exactly the DPU's contract.
+
+Input: one int8 NHWC [1, H, W, 1] tensor with its fix point (the runtime quantises the image
+itself, half up, saturated). Outputs: int8 NHWC ``semi`` [1, H/8, W/8, 65] and ``desc``
+[1, H/8, W/8, 256] with their fix points, told apart by channel count; with ``softmax_in_model``
+also ``prob`` (the model-zoo CPU subgraph fix2float -> softmax -> float2fix, fix point 7).
+
+Inside, onnxruntime computes in float on the int8 grid: the int8 input is dequantised exactly
+(q * 2**-fp), the model's own QuantizeLinear re-quantises it without change, and the outputs
+(already on their grids) are re-quantised exactly to int8. Where this differs from the DPU
+(rounding of ties inside the graph, float32 accumulation) is documented in docs/EMULATION.md.
+"""
+import math
+from pathlib import Path
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+
+from .backends import DESC_CHANNELS, SEMI_CHANNELS, check_input
+from .errors import BackendError, ModelError, require
+from .fixed_point import cpu_softmax, fix2float
+from .tensors import TensorInfo, nchw_to_nhwc
+
+PROB_FIX_POINT = 7
+
+
+def fix_point_of(scale: float, what: str) -> int:
+    """fp with scale == 2**-fp exactly; ModelError if the scale is not a power of two."""
+    fp = -math.log2(scale) if scale > 0 else float("nan")
+    if not math.isfinite(fp) or fp != round(fp) or 2.0 ** -round(fp) != scale:
+        raise ModelError(f"{what}: scale {scale!r} is not a power of two; the DPU needs 2**-fix_point scales "
+                         f"(quantise with the XINT8 configuration)")
+    return int(round(fp))
+
+
+def qdq_io_fix_points(model) -> Tuple[int, Dict[str, int]]:
+    """(input fix point, {output name: fix point}) from a QDQ model's first Q and last DQ nodes."""
+    from onnx import numpy_helper
+
+    graph = model.graph
+    inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    consts = {n.output[0]: numpy_helper.to_array(n.attribute[0].t) for n in graph.node
+              if n.op_type == "Constant" and n.attribute}
+    values = {**inits, **consts}
+
+    def scale_and_zero(node) -> Tuple[float, int]:
+        scale = values.get(node.input[1])
+        zero = values.get(node.input[2]) if len(node.input) > 2 else np.zeros(())
+        if scale is None or np.size(scale) != 1:
+            raise ModelError(f"{node.name}: needs one per-tensor scale (the DPU has no per-channel scales)")
+        if zero is not None and np.any(zero != 0):
+            raise ModelError(f"{node.name}: zero point {zero} is not 0; the DPU's int8 is symmetric")
+        return float(np.asarray(scale).reshape(())), 0
+
+    input_name = graph.input[0].name
+    quant_types = ("QuantizeLinear",)
+    first = [n for n in graph.node if n.op_type in quant_types and n.input[0] == input_name]
+    if not first:
+        raise ModelError("the model's input is not quantised (no QuantizeLinear on it): this is not an INT8 "
+                         "QDQ model; create one with `superpoint-dpu quantize`")
+    fp_in = fix_point_of(scale_and_zero(first[0])[0], f"input {input_name}")
+    outputs = {}
+    producers = {o: n for n in graph.node for o in n.output}
+    for out in graph.output:
+        node = producers.get(out.name)
+        if node is None or node.op_type != "DequantizeLinear":
+            raise ModelError(f"output {out.name} does not come from a DequantizeLinear: not an INT8 QDQ model")
+        outputs[out.name] = fix_point_of(scale_and_zero(node)[0], f"output {out.name}")
+    return fp_in, outputs
+
+
+class EmulationBackend:
+    """The INT8 QDQ model in onnxruntime with the DPU's int8 NHWC input/output contract."""
+
+    name = "int8"
+
+    def __init__(self, model, threads: Optional[int] = None, softmax_in_model: bool = False,
+                 prob_fix_point: int = PROB_FIX_POINT):
+        onnx = require("onnx", "host")
+        from .backends import _session, describe_onnx_model
+
+        self.model_path = Path(model)
+        session = _session(self.model_path, threads)
+        (height, width), roles = describe_onnx_model(session, self.model_path)
+        try:
+            proto = onnx.load(str(self.model_path), load_external_data=False)
+        except Exception as exc:
+            raise ModelError(f"{self.model_path}: cannot read the ONNX graph ({exc})") from exc
+        fp_in, fp_out = qdq_io_fix_points(proto)
+        self._session, self._roles = session, roles
+        self._input_name = session.get_inputs()[0].name
+        self.fixed_size = (height, width)
+        self.input = TensorInfo(self._input_name, (1, height, width, 1), "int8", fp_in)
+        hc, wc = height // 8, width // 8
+        self.outputs = {
+            "semi": TensorInfo(roles["semi"], (1, hc, wc, SEMI_CHANNELS), "int8", fp_out[roles["semi"]]),
+            "desc": TensorInfo(roles["desc"], (1, hc, wc, DESC_CHANNELS), "int8", fp_out[roles["desc"]]),
+        }
+        self.softmax_in_model = softmax_in_model
+        if softmax_in_model:
+            self.outputs["prob"] = TensorInfo("prob", (1, hc, wc, SEMI_CHANNELS), "int8", prob_fix_point)
+
+    def run(self, x: np.ndarray) -> Dict[str, np.ndarray]:
+        check_input(x, self.input, self.fixed_size)
+        real = fix2float(x, self.input.fix_point).reshape(1, 1, x.shape[1], x.shape[2])
+        names = [self._roles["semi"], self._roles["desc"]]
+        semi, desc = self._session.run(names, {self._input_name: real})
+        out = {"semi": to_int8(nchw_to_nhwc(semi), self.outputs["semi"]),
+               "desc": to_int8(nchw_to_nhwc(desc), self.outputs["desc"])}
+        if self.softmax_in_model:
+            out["prob"] = cpu_softmax(out["semi"], self.outputs["semi"].fix_point, self.outputs["prob"].fix_point)
+        return out
+
+
+def to_int8(values: np.ndarray, info: TensorInfo) -> np.ndarray:
+    """Exact int8 codes of dequantised values that lie on the 2**-fp grid (BackendError if not)."""
+    q = values.astype(np.float64) * 2.0 ** info.fix_point
+    codes = np.rint(q)
+    if np.abs(q - codes).max(initial=0.0) > 1e-3 or codes.min(initial=0) < -128 or codes.max(initial=0) > 127:
+        raise BackendError(f"output {info.name} is not on the int8 grid of fix point {info.fix_point}: "
+                           f"the model is not a DPU-style QDQ model")
+    return codes.astype(np.int8)
