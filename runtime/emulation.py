@@ -69,16 +69,87 @@ def qdq_io_fix_points(model) -> Tuple[int, Dict[str, int]]:
     return fp_in, outputs
 
 
+def with_dpu_rounding(model):
+    """A copy of a QDQ model whose activation QuantizeLinear -> DequantizeLinear pairs round ties up.
+
+    onnxruntime's QuantizeLinear rounds ties to even; the DPU computes floor(x * 2**fp + 0.5)
+    and saturates. Each pair becomes Mul(2**fp) -> Add(0.5) -> Floor -> Clip(-128, 127) ->
+    Mul(2**-fp), which is exact in float32 for every value the int8 grid can hold.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    graph = m.graph
+    values = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    consumers = {}
+    for node in graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    new_nodes, dropped, rename = [], set(), {}
+    consts = []
+
+    def const(name, value):
+        consts.append(numpy_helper.from_array(np.array(value, np.float32), name))
+        return name
+
+    for node in graph.node:
+        if node.op_type != "QuantizeLinear" or node.input[0] in values:
+            continue
+        users = consumers.get(node.output[0], [])
+        if not users or any(u.op_type != "DequantizeLinear" for u in users):
+            continue
+        fp = fix_point_of(float(values[node.input[1]].reshape(())), node.name)
+        base = node.output[0] + "_dpu"
+        out = base + "_out"
+        chain = [
+            helper.make_node("Mul", [node.input[0], const(base + "_up", 2.0 ** fp)], [base + "_scaled"]),
+            helper.make_node("Add", [base + "_scaled", const(base + "_half", 0.5)], [base + "_shifted"]),
+            helper.make_node("Floor", [base + "_shifted"], [base + "_floor"]),
+            helper.make_node("Clip", [base + "_floor", const(base + "_lo", -128.0), const(base + "_hi", 127.0)],
+                             [base + "_codes"]),
+            helper.make_node("Mul", [base + "_codes", const(base + "_down", 2.0 ** -fp)], [out]),
+        ]
+        new_nodes.append((node, chain))
+        dropped.add(node.name)
+        for u in users:
+            dropped.add(u.name)
+            rename[u.output[0]] = out
+    rebuilt = []
+    chains = {n.name: c for n, c in new_nodes}
+    for node in graph.node:
+        if node.name in chains:
+            rebuilt.extend(chains[node.name])
+        elif node.name not in dropped:
+            for i, name in enumerate(node.input):
+                node.input[i] = rename.get(name, name)
+            rebuilt.append(node)
+    for out in graph.output:
+        if out.name in rename:  # keep the graph output's name: end the chain in an Identity
+            rebuilt.append(helper.make_node("Identity", [rename[out.name]], [out.name]))
+    del graph.node[:]
+    graph.node.extend(rebuilt)
+    graph.initializer.extend(consts)
+    return m
+
+
 class EmulationBackend:
-    """The INT8 QDQ model in onnxruntime with the DPU's int8 NHWC input/output contract."""
+    """The INT8 QDQ model in onnxruntime with the DPU's int8 NHWC input/output contract.
+
+    ``rounding="dpu"`` (default) rewrites every activation quantiser to round ties up as the DPU
+    does (``with_dpu_rounding``); ``rounding="onnxruntime"`` keeps QuantizeLinear's ties-to-even.
+    """
 
     name = "int8"
 
     def __init__(self, model, threads: Optional[int] = None, softmax_in_model: bool = False,
-                 prob_fix_point: int = PROB_FIX_POINT):
+                 prob_fix_point: int = PROB_FIX_POINT, rounding: str = "dpu"):
         onnx = require("onnx", "host")
         from .backends import _session, describe_onnx_model
 
+        if rounding not in ("dpu", "onnxruntime"):
+            raise BackendError(f"rounding must be 'dpu' or 'onnxruntime', got {rounding!r}")
         self.model_path = Path(model)
         session = _session(self.model_path, threads)
         (height, width), roles = describe_onnx_model(session, self.model_path)
@@ -87,6 +158,9 @@ class EmulationBackend:
         except Exception as exc:
             raise ModelError(f"{self.model_path}: cannot read the ONNX graph ({exc})") from exc
         fp_in, fp_out = qdq_io_fix_points(proto)
+        if rounding == "dpu":
+            session = _session_from_proto(with_dpu_rounding(proto), threads)
+        self.rounding = rounding
         self._session, self._roles = session, roles
         self._input_name = session.get_inputs()[0].name
         self.fixed_size = (height, width)
@@ -110,6 +184,15 @@ class EmulationBackend:
         if self.softmax_in_model:
             out["prob"] = cpu_softmax(out["semi"], self.outputs["semi"].fix_point, self.outputs["prob"].fix_point)
         return out
+
+
+def _session_from_proto(model, threads: Optional[int]):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    if threads:
+        options.intra_op_num_threads = threads
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
 def to_int8(values: np.ndarray, info: TensorInfo) -> np.ndarray:

@@ -4,7 +4,7 @@ The same object runs on a PC (torch, onnxruntime, INT8 emulation) and on the boa
 only the backend differs. Keypoints come back in the caller's pixel frame.
 """
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, Optional, Tuple, Union
 
 import numpy as np
@@ -65,6 +65,10 @@ class SuperPoint:
 
     def detect(self, image: Union[np.ndarray, PathLike]) -> Features:
         """Features of one image (array: grey/BGR/BGRA, uint8/uint16/float in [0, 1]; or a path)."""
+        return self.detect_placements(image, (self.config.softmax,))[self.config.softmax]
+
+    def detect_placements(self, image: Union[np.ndarray, PathLike], placements) -> Dict[str, Features]:
+        """Features for several softmax placements from one backend run: {placement: Features}."""
         t0 = time.perf_counter()
         pre = preprocess(image)
         fixed = getattr(self.backend, "fixed_size", None)
@@ -75,25 +79,29 @@ class SuperPoint:
                 f"(superpoint-dpu export --height {pre.size[0]} --width {pre.size[1]})"
             )
         if float(pre.image.max()) == float(pre.image.min()):
-            return self._no_features(pre, t0)
+            return {p: self._no_features(pre, t0, p) for p in placements}
         x = self.encode(pre.image)
         t1 = time.perf_counter()
         outputs = self.backend.run(x)
         t2 = time.perf_counter()
         fix_points = {role: info.fix_point for role, info in self.backend.outputs.items()}
-        det = postprocess(outputs, fix_points, self.config, self.descriptors)
-        keypoints = det.keypoints + np.array(pre.offset, np.float32)
-        timings = {"preprocess": t1 - t0, "backend": t2 - t1, **det.timings}
-        timings["total"] = time.perf_counter() - t0
-        return Features(keypoints, det.scores, det.descriptors, pre.source_size, timings,
-                        getattr(self.backend, "name", type(self.backend).__name__), self.config.softmax,
-                        det.cells_evaluated)
+        result = {}
+        for placement in placements:
+            t3 = time.perf_counter()
+            det = postprocess(outputs, fix_points, replace(self.config, softmax=placement), self.descriptors)
+            keypoints = det.keypoints + np.array(pre.offset, np.float32)
+            timings = {"preprocess": t1 - t0, "backend": t2 - t1, **det.timings}
+            timings["total"] = t2 - t0 + time.perf_counter() - t3
+            result[placement] = Features(keypoints, det.scores, det.descriptors, pre.source_size, timings,
+                                         getattr(self.backend, "name", type(self.backend).__name__), placement,
+                                         det.cells_evaluated)
+        return result
 
-    def _no_features(self, pre, t0: float) -> Features:
+    def _no_features(self, pre, t0: float, placement: str) -> Features:
         """A constant image has no features. The network is not run: its response there is an
         artefact of its biases (the default weights fire a periodic grid on a black frame)."""
         timings = {k: 0.0 for k in ("backend", "softmax", "nms", "descriptors")}
         timings["preprocess"] = timings["total"] = time.perf_counter() - t0
         desc = np.zeros((0, 256), np.float32) if self.descriptors else None
         return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), desc, pre.source_size, timings,
-                        getattr(self.backend, "name", type(self.backend).__name__), self.config.softmax, 0.0)
+                        getattr(self.backend, "name", type(self.backend).__name__), placement, 0.0)

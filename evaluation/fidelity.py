@@ -1,0 +1,176 @@
+"""How faithful the INT8 model is to FP32: tensors, keypoints, descriptors, matching, per layer.
+
+* per output tensor: SQNR (dB) and the max error in quantisation steps of the INT8 output;
+* keypoints: fraction of INT8 keypoints within 1 / 3 px of an FP32 keypoint, and the reverse;
+* descriptors: cosine between FP32 and INT8 descriptors sampled at the FP32 keypoints;
+* homography pairs: matches, matching precision @1/@3 px and homography correctness @3 px
+  (corner error, EVALUATION.md) for FP32 and INT8 with each softmax placement;
+* a per-tensor sensitivity table (quantise one tensor at a time, the rest in float).
+"""
+from dataclasses import asdict, dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..quantize.sensitivity import sqnr_db
+from ..runtime.backends import OnnxBackend
+from ..runtime.descriptors import sample_descriptors
+from ..runtime.emulation import EmulationBackend
+from ..runtime.errors import ModelError, SuperPointDpuError
+from ..runtime.pipeline import SuperPoint
+from ..runtime.preprocess import float_input, preprocess, quantize_input
+from ..runtime.tensors import dequantize
+from .homography import homography_correctness, match_errors
+from .matching import match_descriptors
+
+PLACEMENTS = ("ps", "ps-sparse", "dpu")
+
+
+@dataclass
+class FidelityReport:
+    fp32_model: str
+    int8_model: str
+    size: List[int]
+    images: int
+    tensors: Dict[str, Dict[str, float]]
+    keypoints: Dict[str, float]
+    descriptor_cosine: Dict[str, float]
+    pairs: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    pair_rows: List[Dict] = field(default_factory=list)
+    cells_evaluated: float = float("nan")
+    sensitivity: List[Dict] = field(default_factory=list)
+
+    def to_dict(self) -> Dict:
+        return asdict(self)
+
+
+def nearest_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """For each point of a, the distance to the nearest point of b (inf if b is empty)."""
+    if len(a) == 0:
+        return np.zeros(0)
+    if len(b) == 0:
+        return np.full(len(a), np.inf)
+    d = np.sqrt(((a[:, None, :].astype(np.float64) - b[None, :, :]) ** 2).sum(-1))
+    return d.min(axis=1)
+
+
+def tensor_fidelity(fp32: OnnxBackend, int8: EmulationBackend, images: Sequence[np.ndarray]) -> Dict:
+    """SQNR and max error in steps of semi and desc over preprocessed images [H, W]."""
+    stats = {role: {"sqnr": [], "steps": []} for role in ("semi", "desc")}
+    for image in images:
+        ref = fp32.run(float_input(image))
+        got = int8.run(quantize_input(image, int8.input.fix_point))
+        for role in stats:
+            fp = int8.outputs[role].fix_point
+            stats[role]["sqnr"].append(sqnr_db(ref[role], dequantize(got[role], fp)))
+            stats[role]["steps"].append(float(np.abs(ref[role] * 2.0 ** fp - got[role]).max()))
+    return {role: {"sqnr_db": float(np.mean(s["sqnr"])), "sqnr_db_min": float(np.min(s["sqnr"])),
+                   "max_error_steps": float(np.max(s["steps"])), "fix_point": int8.outputs[role].fix_point}
+            for role, s in stats.items()}
+
+
+def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
+    m = match_descriptors(features1.descriptors, features2.descriptors)
+    errors = match_errors(features1.keypoints, features2.keypoints, m.pairs, h)
+    row = {"keypoints": (len(features1) + len(features2)) / 2, "matches": len(m)}
+    for t in (1, 3):
+        row[f"precision@{t}px"] = float(np.mean(errors <= t)) if len(errors) else 0.0
+    row.update(homography_correctness(features1.keypoints, features2.keypoints, m.pairs, h, height, width, (3.0,)))
+    return row
+
+
+def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=(), max_keypoints: int = 1000,
+             sensitivity_images: int = 0, progress: bool = True) -> FidelityReport:
+    """The full report. ``images``: preprocessed-size arrays at the models' size; ``pairs``:
+    HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode)."""
+    fp32 = OnnxBackend(fp32_model)
+    int8 = EmulationBackend(int8_model, softmax_in_model=True)
+    if fp32.fixed_size != int8.fixed_size:
+        raise ModelError(f"the FP32 model takes {fp32.fixed_size} but the INT8 model {int8.fixed_size}")
+    pairs = list(pairs)
+    pre_images = [preprocess(im).image for im in images]
+    pre_images += [preprocess(im).image for p in pairs for im in (p.image1, p.image2)]
+    if not pre_images:
+        raise SuperPointDpuError("fidelity needs images or homography pairs")
+    tensors = tensor_fidelity(fp32, int8, tqdm(pre_images, desc="tensors", unit="img", disable=not progress))
+
+    sp32 = SuperPoint(fp32, max_keypoints=max_keypoints)
+    sp8 = SuperPoint(int8, max_keypoints=max_keypoints)
+    agree = {"int8_within_1px": [], "int8_within_3px": [], "fp32_within_1px": [], "fp32_within_3px": []}
+    cosines, cells = [], []
+    for image in tqdm(pre_images, desc="keypoints", unit="img", disable=not progress):
+        f32 = sp32.detect(image)
+        f8 = sp8.detect_placements(image, ("ps", "ps-sparse"))
+        k8 = f8["ps"].keypoints
+        d_int8, d_fp32 = nearest_distances(k8, f32.keypoints), nearest_distances(f32.keypoints, k8)
+        for t in (1, 3):
+            agree[f"int8_within_{t}px"].append(float(np.mean(d_int8 <= t)) if len(d_int8) else 1.0)
+            agree[f"fp32_within_{t}px"].append(float(np.mean(d_fp32 <= t)) if len(d_fp32) else 1.0)
+        if len(f32):
+            raw = int8.run(quantize_input(image, int8.input.fix_point))["desc"][0]
+            d8 = sample_descriptors(raw, f32.keypoints)
+            cosines.extend((d8 * f32.descriptors).sum(1).tolist())
+        cells.append(f8["ps-sparse"].cells_evaluated)
+    report = FidelityReport(
+        str(fp32_model), str(int8_model), list(int8.fixed_size), len(pre_images), tensors,
+        {k: float(np.mean(v)) for k, v in agree.items()},
+        {"median": float(np.median(cosines)) if cosines else float("nan"),
+         "mean": float(np.mean(cosines)) if cosines else float("nan")},
+        cells_evaluated=float(np.mean(cells)))
+    if pairs:
+        report.pair_rows, report.pairs = pair_metrics(sp32, sp8, pairs, progress)
+    if sensitivity_images:
+        from ..quantize.ptq import check_dpu_quantization
+        from ..quantize.sensitivity import sensitivity_table
+        import onnx
+
+        quantized = check_dpu_quantization(onnx.load(str(int8_model)))
+        rows = sensitivity_table(fp32_model, quantized, np.stack(pre_images[:sensitivity_images]), progress)
+        report.sensitivity = [r.to_dict() for r in rows]
+    return report
+
+
+def pair_metrics(sp32: SuperPoint, sp8: SuperPoint, pairs, progress: bool = True):
+    """(per-pair rows, means per configuration) for FP32 and INT8 x each placement."""
+    rows = []
+    for pair in tqdm(pairs, desc="pairs", unit="pair", disable=not progress):
+        height, width = pair.image1.shape[:2]
+        a32, b32 = sp32.detect(pair.image1), sp32.detect(pair.image2)
+        a8 = sp8.detect_placements(pair.image1, PLACEMENTS)
+        b8 = sp8.detect_placements(pair.image2, PLACEMENTS)
+        row = {"pair": pair.name, "fp32": _pair_row(a32, b32, pair.h, height, width)}
+        for p in PLACEMENTS:
+            row[f"int8 {p}"] = _pair_row(a8[p], b8[p], pair.h, height, width)
+        rows.append(row)
+    configs = [k for k in rows[0] if k != "pair"]
+    means = {c: {m: float(np.mean([r[c][m] for r in rows])) for m in rows[0][c] if m != "corner_error"}
+             for c in configs}
+    return rows, means
+
+
+def format_report(report: FidelityReport) -> str:
+    t = report.tensors
+    lines = [f"fidelity of {report.int8_model} against {report.fp32_model} at {report.size[0]}x{report.size[1]}, "
+             f"{report.images} images",
+             f"semi: SQNR {t['semi']['sqnr_db']:.1f} dB (min {t['semi']['sqnr_db_min']:.1f}), max error "
+             f"{t['semi']['max_error_steps']:.0f} steps of 2^-{t['semi']['fix_point']}",
+             f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
+             f"{t['desc']['max_error_steps']:.0f} steps of 2^-{t['desc']['fix_point']}",
+             "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}".format(
+                 report.keypoints["int8_within_1px"], report.keypoints["int8_within_3px"],
+                 report.keypoints["fp32_within_1px"], report.keypoints["fp32_within_3px"]),
+             f"descriptor cosine at FP32 keypoints: median {report.descriptor_cosine['median']:.3f}, "
+             f"mean {report.descriptor_cosine['mean']:.3f}; ps-sparse evaluated "
+             f"{100 * report.cells_evaluated:.1f} % of the INT8 cells"]
+    if report.pairs:
+        lines.append(f"{'configuration':<16} {'matches':>8} {'prec@1px':>9} {'prec@3px':>9} {'H@3px':>7}")
+        for config, m in report.pairs.items():
+            lines.append(f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>9.3f} {m['precision@3px']:>9.3f} "
+                         f"{m['homography@3px']:>7.3f}")
+    if report.sensitivity:
+        from ..quantize.sensitivity import Sensitivity, format_table
+
+        lines.append("most harmful single tensors (the rest in float):")
+        lines.append(format_table([Sensitivity(**r) for r in report.sensitivity], limit=10))
+    return "\n".join(lines)

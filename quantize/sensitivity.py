@@ -1,0 +1,123 @@
+"""Per-tensor quantisation sensitivity: quantise one tensor at a time, the rest in float.
+
+For every tensor of the INT8 model (activation, weight, bias) a copy of the FP32 model gets just
+that tensor on its int8 grid (fix point from the INT8 model), and the outputs are compared with
+FP32: SQNR of semi and desc, and the median cosine of the normalised coarse descriptors. The
+weak layers are the ones whose single quantisation already drops the outputs.
+"""
+from dataclasses import asdict, dataclass
+from typing import Dict, Iterable, List, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..runtime.fixed_point import float2fix, fix2float
+from .ptq import QuantizedTensor
+
+
+@dataclass
+class Sensitivity:
+    tensor: str
+    kind: str
+    fix_point: int
+    sqnr_semi_db: float
+    sqnr_desc_db: float
+    desc_cosine: float
+
+    def to_dict(self) -> Dict:
+        return asdict(self)
+
+
+def sqnr_db(reference: np.ndarray, test: np.ndarray) -> float:
+    """10 log10(sum ref^2 / sum (ref - test)^2); inf when equal."""
+    ref = reference.astype(np.float64)
+    noise = float(np.sum((ref - test.astype(np.float64)) ** 2))
+    signal = float(np.sum(ref ** 2))
+    return float("inf") if noise == 0 else 10.0 * np.log10(max(signal, 1e-300) / noise)
+
+
+def coarse_cosine(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
+    """Median cosine between the L2-normalised coarse descriptors of two [.., C, H, W] maps."""
+    a = desc_a.reshape(desc_a.shape[-3], -1).astype(np.float64)
+    b = desc_b.reshape(desc_b.shape[-3], -1).astype(np.float64)
+    num = (a * b).sum(0)
+    den = np.linalg.norm(a, axis=0) * np.linalg.norm(b, axis=0)
+    return float(np.median(num / np.maximum(den, 1e-30)))
+
+
+def _with_one_quantized(model, tensor: QuantizedTensor):
+    """A copy of the FP32 ONNX ``model`` with ``tensor`` alone put on its int8 grid (None if absent)."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    inits = {t.name: t for t in m.graph.initializer}
+    if tensor.kind != "activation":
+        init = inits.get(tensor.name)
+        if init is None:
+            return None
+        values = numpy_helper.to_array(init)
+        mode = "STD_ROUND"
+        q = fix2float(float2fix(values, tensor.fix_point, 8, mode), tensor.fix_point).astype(values.dtype)
+        init.CopyFrom(numpy_helper.from_array(q, init.name))
+        return m
+    produced = {o for n in m.graph.node for o in n.output} | {i.name for i in m.graph.input}
+    if tensor.name not in produced:
+        return None
+    scale = numpy_helper.from_array(np.array(2.0 ** -tensor.fix_point, np.float32), tensor.name + "_sens_scale")
+    zero = numpy_helper.from_array(np.array(0, np.int8), tensor.name + "_sens_zero")
+    m.graph.initializer.extend([scale, zero])
+    q_out, dq_out = tensor.name + "_sens_q", tensor.name + "_sens_dq"
+    for node in m.graph.node:
+        for i, name in enumerate(node.input):
+            if name == tensor.name:
+                node.input[i] = dq_out
+    for out in m.graph.output:
+        if out.name == tensor.name:
+            return None
+    nodes = [helper.make_node("QuantizeLinear", [tensor.name, scale.name, zero.name], [q_out]),
+             helper.make_node("DequantizeLinear", [q_out, scale.name, zero.name], [dq_out])]
+    # Insert right after the producer so the graph stays topologically sorted.
+    position = next((k + 1 for k, n in enumerate(m.graph.node) if tensor.name in n.output), 0)
+    for k, node in enumerate(nodes):
+        m.graph.node.insert(position + k, node)
+    return m
+
+
+def _run(model_proto, images: np.ndarray):
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    name = session.get_inputs()[0].name
+    return [session.run(["semi", "desc"], {name: im[None, None]}) for im in images]
+
+
+def sensitivity_table(fp32_path, tensors: Sequence[QuantizedTensor], images: np.ndarray,
+                      progress: bool = True) -> List[Sensitivity]:
+    """One row per quantised tensor, on ``images`` [N, H, W]; sorted from most to least harmful."""
+    import onnx
+
+    model = onnx.load(str(fp32_path))
+    reference = _run(model, images)
+    rows = []
+    unique = list({t.name: t for t in tensors}.values())
+    for tensor in tqdm(unique, desc="per-tensor sensitivity", unit="tensor", disable=not progress):
+        variant = _with_one_quantized(model, tensor)
+        if variant is None:
+            continue
+        outputs = _run(variant, images)
+        semi = [sqnr_db(r[0], o[0]) for r, o in zip(reference, outputs)]
+        desc = [sqnr_db(r[1], o[1]) for r, o in zip(reference, outputs)]
+        cos = [coarse_cosine(r[1][0], o[1][0]) for r, o in zip(reference, outputs)]
+        rows.append(Sensitivity(tensor.name, tensor.kind, tensor.fix_point, float(np.mean(semi)),
+                                float(np.mean(desc)), float(np.mean(cos))))
+    return sorted(rows, key=lambda r: min(r.sqnr_semi_db, r.sqnr_desc_db))
+
+
+def format_table(rows: Iterable[Sensitivity], limit: int = 15) -> str:
+    lines = [f"{'tensor':<44} {'kind':<10} {'fp':>3} {'semi dB':>8} {'desc dB':>8} {'desc cos':>8}"]
+    for r in list(rows)[:limit]:
+        lines.append(f"{r.tensor[:44]:<44} {r.kind:<10} {r.fix_point:>3} {r.sqnr_semi_db:>8.1f} "
+                     f"{r.sqnr_desc_db:>8.1f} {r.desc_cosine:>8.3f}")
+    return "\n".join(lines)
