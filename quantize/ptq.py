@@ -248,7 +248,8 @@ def export_deployable(weights, path, height: int, width: int, equalization: bool
 
 def quantize_superpoint(images, height: int, width: int, out_path, weights=None, fp32_path=None,
                         config: PtqConfig = PtqConfig(), num_images: Optional[int] = None,
-                        exclude=(), equalization: bool = True, progress: bool = True) -> PtqReport:
+                        exclude=(), equalization: bool = True, progress: bool = True,
+                        verbose: bool = False) -> PtqReport:
     """Calibrate on ``images`` and quantise: the FP32 model given, or the deployable form of ``weights``.
 
     Without ``fp32_path`` the deployable FP32 model is written next to the output as *_fp32.onnx
@@ -265,4 +266,4 @@ def quantize_superpoint(images, height: int, width: int, out_path, weights=None,
                     "BatchNormalization it cannot fold into a Conv"]
     calibration = load_calibration_set(images, height, width, num_images=num_images, seed=config.seed,
                                        exclude=exclude, progress=progress)
-    return quantize_onnx(fp32_path, out_path, calibration, config, rewrites)
+    return quantize_onnx(fp32_path, out_path, calibration, config, rewrites, verbose)

@@ -1,7 +1,8 @@
 """Per-tensor quantisation sensitivity: quantise one tensor at a time, the rest in float.
 
 For every tensor of the INT8 model (activation, weight, bias) a copy of the FP32 model gets just
-that tensor on its int8 grid (fix point from the INT8 model), and the outputs are compared with
+that tensor on its int8 grid (fix point from the INT8 model; activations round half up as on the
+DPU, weights and bias half away from zero), and the outputs are compared with
 FP32: SQNR of semi and desc, and the median cosine of the normalised coarse descriptors. The
 weak layers are the ones whose single quantisation already drops the outputs.
 """
@@ -88,6 +89,9 @@ def _with_one_quantized(model, tensor: QuantizedTensor):
 def _run(model_proto, images: np.ndarray):
     import onnxruntime as ort
 
+    from ..runtime.emulation import with_dpu_rounding
+
+    model_proto = with_dpu_rounding(model_proto)  # the DPU's half-up rounding, as in the emulation
     session = ort.InferenceSession(model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
     name = session.get_inputs()[0].name
     return [session.run(["semi", "desc"], {name: im[None, None]}) for im in images]

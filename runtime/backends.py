@@ -18,7 +18,7 @@ from .errors import BackendError, ModelError, require
 from .tensors import TensorInfo, nchw_to_nhwc
 
 SEMI_CHANNELS, DESC_CHANNELS = 65, 256
-BACKENDS = ("torch", "onnx")
+BACKENDS = ("torch", "onnx", "int8")
 
 
 def _float_outputs() -> Dict[str, TensorInfo]:
@@ -157,12 +157,19 @@ def cached_onnx_export(weights, height: int, width: int) -> Path:
     return target
 
 
-def make_backend(name: str, weights=None, model=None):
-    """A backend by name: "torch" (weights) or "onnx" (model file, or weights exported on demand)."""
+def make_backend(name: str, weights=None, model=None, softmax_in_model: bool = False):
+    """A backend by name: "torch" (weights), "onnx" (model file, or weights exported on demand),
+    or "int8" (the INT8 QDQ model in the DPU emulation; ``softmax_in_model`` for placement dpu)."""
     if name == "torch":
         if model is not None:
-            raise BackendError("--model is for the onnx backend; the torch backend takes --weights")
+            raise BackendError("--model is for the onnx and int8 backends; the torch backend takes --weights")
         return TorchBackend(weights)
     if name == "onnx":
         return OnnxBackend(model=model, weights=weights)
+    if name == "int8":
+        if model is None:
+            raise BackendError("the int8 backend needs --model MODEL_int8.onnx (make one with `superpoint-dpu quantize`)")
+        from .emulation import EmulationBackend
+
+        return EmulationBackend(model, softmax_in_model=softmax_in_model)
     raise BackendError(f"unknown backend {name!r}; choose one of {BACKENDS}")

@@ -87,7 +87,7 @@ def with_dpu_rounding(model):
     for node in graph.node:
         for name in node.input:
             consumers.setdefault(name, []).append(node)
-    new_nodes, dropped, rename = [], set(), {}
+    new_nodes, dropped, rename = [], set(), {}  # dropped: outputs of the replaced DequantizeLinear nodes
     consts = []
 
     def const(name, value):
@@ -112,16 +112,15 @@ def with_dpu_rounding(model):
             helper.make_node("Mul", [base + "_codes", const(base + "_down", 2.0 ** -fp)], [out]),
         ]
         new_nodes.append((node, chain))
-        dropped.add(node.name)
         for u in users:
-            dropped.add(u.name)
+            dropped.add(u.output[0])
             rename[u.output[0]] = out
     rebuilt = []
-    chains = {n.name: c for n, c in new_nodes}
+    chains = {n.output[0]: c for n, c in new_nodes}  # nodes keyed by output: names may be empty
     for node in graph.node:
-        if node.name in chains:
-            rebuilt.extend(chains[node.name])
-        elif node.name not in dropped:
+        if node.output[0] in chains:
+            rebuilt.extend(chains[node.output[0]])
+        elif node.output[0] not in dropped:
             for i, name in enumerate(node.input):
                 node.input[i] = rename.get(name, name)
             rebuilt.append(node)

@@ -52,7 +52,7 @@ class SuperPoint:
         if isinstance(backend, str):
             from .backends import make_backend
 
-            backend = make_backend(backend, weights=weights, model=model)
+            backend = make_backend(backend, weights=weights, model=model, softmax_in_model=softmax == "dpu")
         self.backend = backend
         self.descriptors = descriptors
 

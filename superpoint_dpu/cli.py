@@ -8,8 +8,10 @@ from .runtime.errors import SuperPointDpuError
 
 
 def _detector_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="network backend (default torch)")
-    parser.add_argument("--model", type=Path, help="ONNX model for --backend onnx (default: export the weights)")
+    parser.add_argument("--backend", choices=("torch", "onnx", "int8"), default="torch",
+                        help="torch (FP32), onnx (FP32 ONNX) or int8 (INT8 QDQ model, DPU emulation)")
+    parser.add_argument("--model", type=Path, help="ONNX model for --backend onnx (default: export the weights) "
+                                                   "or INT8 QDQ model for --backend int8")
     parser.add_argument("--weights", type=Path, help="weights file (default: $SUPERPOINT_DPU_WEIGHTS or the built-in)")
     parser.add_argument("--softmax", choices=("ps", "ps-sparse", "dpu"), default="ps", help="softmax placement")
     parser.add_argument("--threshold", type=float, default=0.015, help="detection threshold (default 0.015)")
@@ -131,6 +133,61 @@ def cmd_bench_postprocess(args) -> int:
     return 0
 
 
+def _size(text: str):
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be HEIGHTxWIDTH such as 480x640, got {text!r}")
+    return height, width
+
+
+def cmd_quantize(args) -> int:
+    from .quantize.ptq import PtqConfig, format_report, quantize_superpoint
+
+    config = PtqConfig(method=args.method, algorithm=args.algorithm, iterations=args.iterations, seed=args.seed)
+    report = quantize_superpoint(args.images, args.height, args.width, args.out, weights=args.weights,
+                                 fp32_path=args.fp32, config=config, num_images=args.num_images,
+                                 equalization=not args.no_equalization, verbose=args.verbose)
+    print(format_report(report))
+    print(f"report with every quantised tensor and its fix point: {report.model.replace('.onnx', '.quant.json')}")
+    return 0
+
+
+def cmd_fidelity(args) -> int:
+    from .evaluation.fidelity import fidelity, format_report
+    from .evaluation.hpatches import load_pairs
+    from .quantize.calibration import list_images
+    from .runtime.backends import OnnxBackend
+    from .runtime.io import read_image, write_json_atomic
+    from .runtime.preprocess import fit_to_size
+
+    size = OnnxBackend(args.int8).fixed_size
+    images = [fit_to_size(read_image(p), *size)[0] for p in list_images(args.images)] if args.images else []
+    pairs = list(load_pairs(args.pairs, size)) if args.pairs else []
+    report = fidelity(args.fp32, args.int8, images, pairs, max_keypoints=args.max_keypoints,
+                      sensitivity_images=args.sensitivity_images)
+    print(format_report(report))
+    if args.json:
+        write_json_atomic(args.json, report.to_dict())
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from .compile.inspect_xmodel import deployment_verdict, format_summary, to_json
+    from .compile.xmodel import read_xmodel
+
+    model = read_xmodel(args.model)
+    verdict = deployment_verdict(model, args.board, args.vai) if model.compiled or args.board else None
+    if args.json:
+        import json
+
+        print(json.dumps(to_json(model, verdict), indent=2))
+    else:
+        print(format_summary(model, verdict))
+    return 0 if verdict is None or verdict.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -168,6 +225,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--weights", type=Path)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("quantize", help="INT8 post-training quantisation with amd-quark (XINT8, the DPU's scheme)")
+    p.add_argument("--images", type=Path, nargs="+", required=True,
+                   help="calibration image folder(s), searched recursively (not the evaluation pairs)")
+    p.add_argument("--height", type=int, required=True)
+    p.add_argument("--width", type=int, required=True)
+    p.add_argument("--out", type=Path, required=True, help="the INT8 QDQ model to write (…_int8.onnx)")
+    p.add_argument("--fp32", type=Path, help="quantise this FP32 ONNX as it is (default: export the deployable form)")
+    p.add_argument("--weights", type=Path)
+    p.add_argument("--method", choices=("minmse", "nonoverflow", "percentile"), default="minmse",
+                   help="activation calibration (default minmse)")
+    p.add_argument("--algorithm", choices=("none", "adaround", "adaquant"), default="none",
+                   help="fine-tune weights after calibration (amd-quark AdaRound/AdaQuant)")
+    p.add_argument("--iterations", type=int, default=500, help="AdaRound/AdaQuant iterations per layer")
+    p.add_argument("--num-images", type=int, help="use at most N calibration images (sampled, seeded)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-equalization", action="store_true", help="skip cross-layer equalisation")
+    p.add_argument("--verbose", action="store_true", help="show amd-quark's own log")
+    p.set_defaults(func=cmd_quantize)
+
+    p = sub.add_parser("fidelity", help="how far the INT8 model is from FP32 (tensors, keypoints, matching, layers)")
+    p.add_argument("--fp32", type=Path, required=True)
+    p.add_argument("--int8", type=Path, required=True)
+    p.add_argument("--images", type=Path, help="a folder of images")
+    p.add_argument("--pairs", type=Path, help="homography pairs in the HPatches layout")
+    p.add_argument("--max-keypoints", type=int, default=1000)
+    p.add_argument("--sensitivity-images", type=int, default=2,
+                   help="images for the per-tensor sensitivity table (0: skip it)")
+    p.add_argument("--json", type=Path)
+    p.set_defaults(func=cmd_fidelity)
+
+    p = sub.add_parser("inspect", help="summary of an xmodel and, for a board, the SuperPoint deployment verdict")
+    p.add_argument("model", type=Path)
+    p.add_argument("--board", default="kv260", help="kv260 (default), kr260, zcu102, zcu104")
+    p.add_argument("--vai", help="the Vitis AI version of the board's overlay (default: 2.5)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)

@@ -1,0 +1,190 @@
+"""INT8: deployable form, amd-quark XINT8 PTQ, the DPU-contract emulation backend, placements, fidelity."""
+import math
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import numpy_helper
+
+from conftest import BOAT, DATA, TUM
+from superpoint_dpu.models.deployable import deployable, max_relative_difference
+from superpoint_dpu.models.superpoint import MagicLeapSuperPoint
+from superpoint_dpu.quantize.calibration import CalibrationError, CalibrationReader, load_calibration_set
+from superpoint_dpu.quantize.ptq import PtqConfig, QuantizationError, check_dpu_quantization, quantize_superpoint
+from superpoint_dpu.runtime.emulation import EmulationBackend, with_dpu_rounding
+from superpoint_dpu.runtime.errors import BackendError, ModelError
+from superpoint_dpu.runtime.io import read_image
+from superpoint_dpu.runtime.pipeline import SuperPoint
+from superpoint_dpu.runtime.postprocess import PostprocessConfig, postprocess
+from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess, quantize_input
+
+H, W = 120, 160
+
+
+@pytest.fixture(scope="module")
+def int8_model(tmp_path_factory, weights_path):
+    out = tmp_path_factory.mktemp("int8") / "sp_int8.onnx"
+    report = quantize_superpoint([DATA / "tum_fr2_desk"], H, W, out, weights=weights_path, progress=False)
+    return report
+
+
+def test_deployable_form_is_exact_on_real_images(torch_backend):
+    net = torch_backend.network
+    for path in TUM[:2]:
+        image = torch.from_numpy(preprocess(path).image)[None, None]
+        for eq in (False, True):
+            diff = max_relative_difference(net, deployable(net, equalization=eq), image)
+            assert max(diff.values()) < 1e-4, diff
+    ml = MagicLeapSuperPoint().eval()
+    image = torch.from_numpy(preprocess(TUM[0]).image[:64, :96].copy())[None, None]
+    assert max(max_relative_difference(ml, deployable(ml), image).values()) < 1e-4
+
+
+def test_quantisation_gives_power_of_two_scales_and_zero_points(int8_model):
+    model = onnx.load(int8_model.model)
+    inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    qdq = [n for n in model.graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]
+    assert len(qdq) > 40
+    for node in qdq:
+        scale = float(inits[node.input[1]].reshape(()))
+        assert math.frexp(scale)[0] == 0.5, (node.name, scale)
+        zero = inits[node.input[2]]
+        assert zero.dtype == np.int8 and not zero.any()
+    kinds = {t.kind for t in int8_model.tensors}
+    assert kinds == {"activation", "weight", "bias"}
+    assert "BatchNorms after ReLU rewritten exactly" in " ".join(int8_model.rewrites)
+
+
+def test_check_rejects_non_power_of_two_scales(int8_model):
+    model = onnx.load(int8_model.model)
+    for init in model.graph.initializer:
+        if init.name.endswith("_scale") and init.dims == []:
+            init.CopyFrom(numpy_helper.from_array(np.array(0.3, np.float32), init.name))
+            break
+    with pytest.raises(QuantizationError, match="not a power of two"):
+        check_dpu_quantization(model)
+
+
+def test_emulation_backend_presents_the_dpu_contract(int8_model):
+    backend = EmulationBackend(int8_model.model, softmax_in_model=True)
+    assert backend.input.dtype == "int8" and backend.input.shape == (1, H, W, 1)
+    assert backend.outputs["semi"].shape == (1, H // 8, W // 8, 65)
+    assert backend.outputs["desc"].shape == (1, H // 8, W // 8, 256)
+    assert backend.outputs["prob"].fix_point == 7
+    fps = {t.name: t.fix_point for t in int8_model.tensors}
+    assert backend.input.fix_point == fps["image"]
+    image, _ = fit_to_size(read_image(BOAT / "1.png"), H, W)
+    out = backend.run(quantize_input(preprocess(image).image, backend.input.fix_point))
+    for role in ("semi", "desc", "prob"):
+        assert out[role].dtype == np.int8 and out[role].shape == backend.outputs[role].shape
+        assert out[role].flags.c_contiguous
+    with pytest.raises(BackendError, match="int8 NHWC"):
+        backend.run(np.zeros((1, H, W, 1), np.float32))
+
+
+def test_dpu_placement_is_on_the_2_to_minus_7_grid(int8_model):
+    sp = SuperPoint(EmulationBackend(int8_model.model, softmax_in_model=True), softmax="dpu")
+    image, _ = fit_to_size(read_image(BOAT / "1.png"), H, W)
+    feats = sp.detect(image)
+    assert len(feats) > 10
+    codes = feats.scores * 128
+    np.testing.assert_array_equal(codes, np.round(codes))
+    assert feats.scores.max() <= 127 / 128
+
+
+def test_sparse_equals_dense_on_emulated_int8_logits(int8_model):
+    backend = EmulationBackend(int8_model.model)
+    fps = {r: i.fix_point for r, i in backend.outputs.items()}
+    for path in TUM + [BOAT / "1.png"]:
+        image, _ = fit_to_size(read_image(path), H, W)
+        out = backend.run(quantize_input(preprocess(image).image, backend.input.fix_point))
+        dense = postprocess(out, fps, PostprocessConfig(softmax="ps", max_keypoints=None))
+        sparse = postprocess(out, fps, PostprocessConfig(softmax="ps-sparse", max_keypoints=None))
+        np.testing.assert_array_equal(dense.keypoints, sparse.keypoints)
+        np.testing.assert_array_equal(dense.scores, sparse.scores)
+        assert sparse.cells_evaluated < 1.0
+
+
+def test_dpu_rounding_rewrite_changes_only_the_rounding(int8_model):
+    import onnxruntime as ort
+
+    model = onnx.load(int8_model.model)
+    rewritten = with_dpu_rounding(model)
+    # the same rewrite with ties-to-even rounding reproduces onnxruntime's QuantizeLinear exactly
+    even = onnx.ModelProto()
+    even.CopyFrom(rewritten)
+    for node in even.graph.node:
+        if node.op_type == "Floor":
+            node.op_type = "Round"
+        if node.op_type == "Add" and node.input[1].endswith("_half"):
+            node.op_type = "Identity"
+            del node.input[1]
+    image, _ = fit_to_size(read_image(BOAT / "2.png"), H, W)
+    x = {"image": (quantize_input(preprocess(image).image, 7).astype(np.float32) / 128).reshape(1, 1, H, W)}
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, x)
+    for a, b in zip(run(even), run(model)):
+        np.testing.assert_array_equal(a, b)
+    # and with the DPU's half-up rounding the codes differ somewhere (ties do occur)
+    assert any(np.any(a != b) for a, b in zip(run(rewritten), run(model)))
+
+
+def test_calibration_reader_and_bad_folders(tmp_path):
+    (tmp_path / "sub").mkdir()
+    for i, path in enumerate(TUM[:3]):
+        (tmp_path / "sub" / f"{i}.png").write_bytes(path.read_bytes())
+    (tmp_path / "broken.png").write_text("not an image")
+    calib = load_calibration_set(tmp_path, 64, 80, progress=False)
+    assert len(calib) == 3 and len(calib.skipped) == 1 and "broken.png" in calib.skipped[0][0]
+    reader = CalibrationReader(calib)
+    batches = list(reader)
+    assert len(batches) == 3 and batches[0]["image"].shape == (1, 1, 64, 80)
+    assert reader.get_next() is None
+    reader.rewind()
+    assert reader.get_next() is not None
+    again = load_calibration_set(tmp_path, 64, 80, num_images=2, seed=3, progress=False)
+    assert again.paths == load_calibration_set(tmp_path, 64, 80, num_images=2, seed=3, progress=False).paths
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(CalibrationError, match="no image files"):
+        load_calibration_set(empty, 64, 80)
+    only_bad = tmp_path / "bad"
+    only_bad.mkdir()
+    (only_bad / "x.jpg").write_text("nope")
+    with pytest.raises(CalibrationError, match="could be read"):
+        load_calibration_set(only_bad, 64, 80, progress=False)
+
+
+def test_quantize_refuses_a_model_of_another_size(tmp_path, int8_model):
+    with pytest.raises(QuantizationError, match="120x160"):
+        quantize_superpoint([DATA / "tum_fr2_desk"], 64, 80, tmp_path / "x.onnx", fp32_path=int8_model.fp32_model,
+                            progress=False)
+
+
+def test_emulation_refuses_models_that_are_not_int8_superpoint(tmp_path, int8_model):
+    with pytest.raises(ModelError, match="not quantised"):
+        EmulationBackend(int8_model.fp32_model)
+    path = tmp_path / "other.onnx"
+    net = torch.nn.Conv2d(1, 3, 3)
+    torch.onnx.export(net, torch.zeros(1, 1, 16, 16), str(path), dynamo=False)
+    with pytest.raises(ModelError, match="SuperPoint raw-head"):
+        EmulationBackend(path)
+
+
+def test_int8_backend_by_name_needs_a_model():
+    with pytest.raises(BackendError, match="--model"):
+        SuperPoint("int8")
+
+
+def test_fidelity_report_on_the_shipped_pair(int8_model):
+    from superpoint_dpu.evaluation.fidelity import fidelity, format_report
+    from superpoint_dpu.evaluation.hpatches import load_pairs
+
+    report = fidelity(int8_model.fp32_model, int8_model.model, pairs=list(load_pairs(BOAT, (H, W))),
+                      sensitivity_images=1, progress=False)
+    assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 dpu"}
+    assert report.pairs["int8 ps"] == report.pairs["int8 ps-sparse"]
+    assert -5 < report.tensors["semi"]["sqnr_db"] < 60
+    assert report.sensitivity and {"tensor", "sqnr_semi_db", "desc_cosine"} <= set(report.sensitivity[0])
+    text = format_report(report)
+    assert "int8 dpu" in text and "most harmful" in text
