@@ -1,5 +1,9 @@
 """The demo: default weights, the bundled boat pair with its ground truth, detection, matching,
-a printed table and a picture of the matches."""
+a printed table and a picture of the matches; FP32 (torch, onnx) and INT8 (DPU emulation, with
+the softmax on the PS and "on the DPU") side by side.
+
+The INT8 model is quantised once, on the bundled TUM frames (never on the evaluated pair), at the
+pair's size, and cached next to the weights."""
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -13,7 +17,25 @@ from .homography import match_errors, read_homography
 from .hpatches import list_pairs
 from .matching import match_descriptors
 
-RUNS = (("torch", "ps"), ("onnx", "ps"), ("onnx", "ps-sparse"))
+RUNS = (("torch", "ps"), ("onnx", "ps"), ("onnx", "ps-sparse"), ("int8", "ps"), ("int8", "ps-sparse"),
+        ("int8", "dpu"))
+
+
+def cached_int8_model(weights, height: int, width: int, progress: bool = True) -> Path:
+    """The INT8 model of ``weights`` at HxW, quantised on the bundled TUM frames (cached)."""
+    import hashlib
+
+    from ..models.weights import cache_dir, resolve_weights, sha256_of
+    from ..quantize.ptq import quantize_superpoint
+
+    path, _ = resolve_weights(weights)
+    digest = hashlib.sha256(sha256_of(path).encode()).hexdigest()[:16]
+    target = cache_dir() / "int8" / f"superpoint-{digest}-{height}x{width}_int8.onnx"
+    if not target.is_file() or not target.with_name(target.stem + "_fp32.onnx").is_file():
+        if progress:
+            print(f"quantising the INT8 model once ({height}x{width}, calibration on {sample_path('tum_fr2_desk')})")
+        quantize_superpoint([sample_path("tum_fr2_desk")], height, width, target, weights=path, progress=progress)
+    return target
 
 
 def match_pair(sp: SuperPoint, image1, image2, h: Optional[np.ndarray]) -> Dict:
@@ -38,8 +60,13 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
     image1, image2, h = read_image(path1), read_image(path2), read_homography(h_path)
     rows: List[Dict] = []
     backends = {}
+    size = (image1.shape[0] - image1.shape[0] % 8, image1.shape[1] - image1.shape[1] % 8)
     for backend, softmax in RUNS:
-        if backend not in backends:
+        if backend == "int8" and backend not in backends:
+            from ..runtime.emulation import EmulationBackend
+
+            backends[backend] = EmulationBackend(cached_int8_model(weights, *size), softmax_in_model=True)
+        elif backend not in backends:
             backends[backend] = SuperPoint(backend, weights=weights).backend
         sp = SuperPoint(backends[backend], softmax=softmax)
         sp.detect(image1)  # warm-up: first-call costs (ONNX export, allocations) are not the steady state

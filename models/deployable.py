@@ -3,18 +3,19 @@
 Every quantisation path (amd-quark on the PC, vai_q_pytorch in the Vitis AI docker, Brevitas
 for QAT) starts from this one network, so a fix point means the same tensor everywhere.
 
-The form is a chain of ``conv -> ReLU [-> per-channel add]`` units with max-pools, and two
+The form is a chain of ``conv -> ReLU [-> per-channel affine]`` units with max-pools, and two
 heads ending in plain convs (raw ``semi`` and ``desc``). It is reached by exact rewrites only:
 
 * a BatchNorm right after a conv (the heads' last 1x1 convs of the open layout) folds into it;
-* a BatchNorm after a ReLU, y = a * relu(z) + b with a > 0, becomes a * (relu(z) + b / a): the
-  add of b / a stays (a depthwise 1x1 conv with weight 1, which the DPU runs), and a moves into
-  the input channels of the next conv(s) — through max-pool, which commutes with a positive
-  per-channel scale. Zero padding then happens where it did before (a * 0 = 0), so the result
-  is exact everywhere, borders included;
-* cross-layer equalisation (Nagel et al., 2019) rescales output channel k of a conv by 1 / s_k,
-  its add constant by 1 / s_k, and input channel k of the consumers by s_k (ReLU and max-pool
-  are positively homogeneous), equalising weight ranges across layer pairs.
+* a BatchNorm after a ReLU, y = a * relu(z) + b, cannot fold into its conv; it stays as a
+  per-channel affine, a depthwise 1x1 conv (weight a, bias b), which the DPU runs;
+* equalisation rescales per channel with positive factors, exact because ReLU and max-pool
+  commute with them and zero padding stays zero: the conv's output channel k by s1_k, the
+  affine (a, b) by (s2_k / s1_k, s2_k) and the consumers' input channel k by 1 / s2_k. s1, s2
+  make the three per-channel ranges (conv weights, affine weight, consumer weights) equal to
+  their geometric mean, so none of the three tensors has a few channels that set its
+  per-tensor int8 range for all the others. Without an affine (MagicLeap layout) it is the
+  two-way cross-layer equalisation of Nagel et al. (2019).
 
 Runs on Python 3.7 / PyTorch 1.10 (the Vitis AI 2.5 docker quantises this module).
 """
@@ -32,34 +33,35 @@ POOL_AFTER = ("conv1b", "conv2b", "conv3b")
 HEADS = (("convPa", "convPb"), ("convDa", "convDb"))
 
 
-class ChannelAdd(nn.Conv2d):
-    """x + c per channel, as a depthwise 1x1 conv with weight 1 (a DPU op; exact in int8)."""
+class ChannelAffine(nn.Conv2d):
+    """a * x + b per channel, as a depthwise 1x1 conv (a DPU op)."""
 
-    def __init__(self, constant: torch.Tensor):
-        channels = constant.numel()
+    def __init__(self, scale: torch.Tensor, shift: torch.Tensor):
+        channels = scale.numel()
         super().__init__(channels, channels, 1, groups=channels, bias=True)
         with torch.no_grad():
-            self.weight.fill_(1.0)
-            self.bias.copy_(constant.reshape(-1))
+            self.weight.copy_(scale.reshape(-1, 1, 1, 1))
+            self.bias.copy_(shift.reshape(-1))
 
 
 class DeployableSuperPoint(nn.Module):
-    """conv -> ReLU [-> add] units, max-pools after conv1b/2b/3b, heads Pa->Pb and Da->Db.
+    """conv -> ReLU [-> affine] units, max-pools after conv1b/2b/3b, heads Pa->Pb and Da->Db.
 
     Output: (semi [B, 65, H/8, W/8], desc [B, 256, H/8, W/8]), like the source network.
-    ``adds`` holds the per-channel add after the ReLU of each unit that has one.
+    ``affines`` holds the per-channel (scale, shift) after the ReLU of each unit that has one.
     """
 
     layout = "deployable"
 
-    def __init__(self, convs: Dict[str, nn.Conv2d], adds: Dict[str, torch.Tensor]):
+    def __init__(self, convs: Dict[str, nn.Conv2d], affines: Dict[str, Tuple[torch.Tensor, torch.Tensor]]):
         super().__init__()
         self.convs = nn.ModuleDict(OrderedDict((k, convs[k]) for k in BACKBONE + HEADS[0] + HEADS[1]))
-        self.adds = nn.ModuleDict(OrderedDict((k, ChannelAdd(v)) for k, v in adds.items()))
+        self.adds = nn.ModuleDict(OrderedDict((k, ChannelAffine(*v)) for k, v in affines.items()))
         self.relu = nn.ReLU(inplace=False)
         self.pool = nn.MaxPool2d(kernel_size=2, stride=2)
 
     def unit(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        """conv -> ReLU, then the unit's affine if it has one."""
         x = self.relu(self.convs[name](x))
         if name in self.adds:
             x = self.adds[name](x)
@@ -108,7 +110,7 @@ def _from_open(net: OpenSuperPoint):
     blocks = [b for stage in net.backbone for b in stage if not isinstance(b, nn.MaxPool2d)]
     blocks += [net.detector[0], net.descriptor[0], net.detector[1], net.descriptor[1]]
     names = list(BACKBONE) + ["convPa", "convDa", "convPb", "convDb"]
-    convs, adds, scales = {}, {}, {}
+    convs, affines = {}, {}
     for name, block in zip(names, blocks):
         conv = _copy_conv(block.conv)
         a, b = _bn_affine(block.bn)
@@ -116,40 +118,43 @@ def _from_open(net: OpenSuperPoint):
             with torch.no_grad():
                 conv.weight.mul_(a.view(-1, 1, 1, 1))
                 conv.bias.copy_(a * conv.bias + b)
-        else:  # conv -> ReLU -> BN: keep b / a as an add, move a to the consumers
+        else:  # conv -> ReLU -> BN: a per-channel affine after the ReLU
             if not bool((a > 0).all()):
                 bad = [int(i) for i in torch.nonzero(a <= 0).flatten()[:5]]
                 raise ModelError(
-                    "{}: BatchNorm after ReLU has non-positive scale in channels {}; the exact "
-                    "rewrite needs a > 0 (it commutes with ReLU and max-pool only then)".format(name, bad))
-            adds[name] = b / a
-            scales[name] = a
+                    "{}: BatchNorm after ReLU has non-positive scale in channels {}; equalisation needs "
+                    "a > 0 (positive factors commute with ReLU and max-pool)".format(name, bad))
+            affines[name] = (a, b)
         convs[name] = conv
-    for name, a in scales.items():
-        for consumer in consumers(name):
-            with torch.no_grad():
-                convs[consumer].weight.mul_(a.view(1, -1, 1, 1))
-    return convs, adds
+    return convs, affines
 
 
-def equalize(convs: Dict[str, nn.Conv2d], adds: Dict[str, torch.Tensor], iterations: int = 8) -> None:
-    """Cross-layer equalisation in place: per channel, s = sqrt(r_out / r_in) balances the
-    output-channel weight range of a conv against the input-channel range of its consumers."""
+def equalize(convs: Dict[str, nn.Conv2d], affines: Dict[str, Tuple[torch.Tensor, torch.Tensor]],
+             iterations: int = 8) -> None:
+    """Equalisation in place (see the module docstring): per unit and channel, the ranges of the
+    conv's output channel, the affine weight and the consumers' input channel become equal."""
     for _ in range(iterations):
         for name in BACKBONE + (HEADS[0][0], HEADS[1][0]):
             producer = convs[name]
             users = [convs[c] for c in consumers(name)]
-            r_out = producer.weight.detach().abs().amax(dim=(1, 2, 3))
-            r_in = torch.stack([u.weight.detach().abs().amax(dim=(0, 2, 3)) for u in users]).amax(dim=0)
-            s = torch.sqrt(r_out / r_in.clamp_min(1e-12))
-            s = torch.where((r_out > 0) & (r_in > 0), s, torch.ones_like(s))
+            r1 = producer.weight.detach().abs().amax(dim=(1, 2, 3))
+            r3 = torch.stack([u.weight.detach().abs().amax(dim=(0, 2, 3)) for u in users]).amax(dim=0)
+            live = (r1 > 1e-12) & (r3 > 1e-12)
+            if name in affines:
+                a, b = affines[name]
+                target = torch.pow(r1 * a * r3, 1.0 / 3.0)
+            else:
+                a = b = None
+                target = torch.sqrt(r1 * r3)
+            s1 = torch.where(live, target / r1.clamp_min(1e-30), torch.ones_like(r1))
+            s2 = torch.where(live, r3 / target.clamp_min(1e-30), torch.ones_like(r1)) if a is not None else s1
             with torch.no_grad():
-                producer.weight.div_(s.view(-1, 1, 1, 1))
-                producer.bias.div_(s)
-                if name in adds:
-                    adds[name] = adds[name] / s
+                producer.weight.mul_(s1.view(-1, 1, 1, 1))
+                producer.bias.mul_(s1)
+                if a is not None:
+                    affines[name] = (a * s2 / s1, b * s2)
                 for u in users:
-                    u.weight.mul_(s.view(1, -1, 1, 1))
+                    u.weight.div_(s2.view(1, -1, 1, 1))
 
 
 def deployable(net: nn.Module, equalization: bool = True, iterations: int = 8) -> DeployableSuperPoint:
@@ -157,14 +162,14 @@ def deployable(net: nn.Module, equalization: bool = True, iterations: int = 8) -
     if isinstance(net, DeployableSuperPoint):
         return net
     if isinstance(net, OpenSuperPoint):
-        convs, adds = _from_open(net)
+        convs, affines = _from_open(net)
     elif isinstance(net, MagicLeapSuperPoint):
-        convs, adds = _from_magicleap(net)
+        convs, affines = _from_magicleap(net)
     else:
         raise ModelError("deployable() takes a SuperPoint network from models/, got {}".format(type(net).__name__))
     if equalization:
-        equalize(convs, adds, iterations)
-    model = DeployableSuperPoint(convs, adds)
+        equalize(convs, affines, iterations)
+    model = DeployableSuperPoint(convs, affines)
     return model.float().eval()
 
 
@@ -182,9 +187,10 @@ def describe(model: DeployableSuperPoint) -> List[Dict[str, object]]:
     for name, conv in model.convs.items():
         w = conv.weight.detach()
         row = {"conv": name, "shape": list(w.shape), "weight_absmax": float(w.abs().max()),
-               "add": name in model.adds}
+               "affine": name in model.adds}
         if name in model.adds:
-            row["add_absmax"] = float(model.adds[name].bias.detach().abs().max())
+            row["affine_scale_absmax"] = float(model.adds[name].weight.detach().abs().max())
+            row["affine_shift_absmax"] = float(model.adds[name].bias.detach().abs().max())
         rows.append(row)
     return rows
 

@@ -22,7 +22,8 @@ import numpy as np
 from ..runtime.errors import SuperPointDpuError, require
 from .calibration import CalibrationReader, CalibrationSet
 
-METHODS = ("minmse", "nonoverflow", "percentile")
+# amd-quark's Percentile calibration yields float (not power-of-two) bias scales: not offered.
+METHODS = ("minmse", "nonoverflow")
 ALGORITHMS = ("none", "adaround", "adaquant")
 
 
@@ -42,6 +43,8 @@ class PtqConfig:
     iterations: int = 500
     learning_rate: Optional[float] = None
     seed: int = 0
+    border_ring: int = 1  # outlier-aware fix points of the H/8 tensors ignore this many border cells; 0: off
+    ring_strides: tuple = (8,)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -79,8 +82,7 @@ def _quark_config(config: PtqConfig, num_images: int, verbose: bool = False):
     require("quark.onnx", "host")
     from quark.onnx import AdaQuantConfig, AdaRoundConfig, CalibMethod, QConfig, QLayerConfig, XInt8Spec
 
-    method = {"minmse": CalibMethod.MinMSE, "nonoverflow": CalibMethod.MinMax,
-              "percentile": CalibMethod.Percentile}[config.method]
+    method = {"minmse": CalibMethod.MinMSE, "nonoverflow": CalibMethod.MinMax}[config.method]
     activation = XInt8Spec(calibration_method=method)
     weight = XInt8Spec(calibration_method=CalibMethod.MinMax if config.method == "nonoverflow" else CalibMethod.MinMSE)
     algos = []
@@ -123,6 +125,12 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
                 stack.enter_context(contextlib.redirect_stdout(log))
                 stack.enter_context(contextlib.redirect_stderr(log))
             ModelQuantizer(quark_config).quantize_model(str(fp32_path), tmp, reader)
+        if config.border_ring > 0:
+            from .outliers import apply_interior_fix_points
+
+            rewrites = list(rewrites or []) + [
+                "outlier-aware fix point: " + line for line in apply_interior_fix_points(
+                    fp32_path, tmp, calibration.images, config.border_ring, config.ring_strides)]
         model = onnx.load(tmp)
         tensors = check_dpu_quantization(model)
         os.replace(tmp, out_path)
@@ -237,11 +245,12 @@ def export_deployable(weights, path, height: int, width: int, equalization: bool
     export_onnx(model, path, height, width, metadata={"weights_sha256": info.sha256, "form": "deployable"})
     rewrites = []
     if info.layout == "open":
-        rewrites += ["10 BatchNorms after ReLU rewritten exactly: y = a*relu(z) + b -> a*(relu(z) + b/a), the add as a "
-                     "depthwise 1x1 conv (weight 1), a moved into the next conv's input channels (through max-pool)",
+        rewrites += ["10 BatchNorms after ReLU (which cannot fold into their conv) kept as per-channel affines: "
+                     "depthwise 1x1 convs, a DPU op",
                      "2 BatchNorms right after the heads' last convs folded into them"]
     if equalization:
-        rewrites.append("cross-layer equalisation (8 sweeps over the conv pairs, branch point into both heads)")
+        rewrites.append("three-way equalisation per unit (conv output channel, affine weight, consumer input "
+                        "channel to their geometric mean; exact through ReLU and max-pool), 8 sweeps")
     rewrites.append(f"max relative difference to the loaded network: semi {diff['semi']:.1e}, desc {diff['desc']:.1e}")
     return rewrites
 

@@ -144,7 +144,8 @@ def _size(text: str):
 def cmd_quantize(args) -> int:
     from .quantize.ptq import PtqConfig, format_report, quantize_superpoint
 
-    config = PtqConfig(method=args.method, algorithm=args.algorithm, iterations=args.iterations, seed=args.seed)
+    config = PtqConfig(method=args.method, algorithm=args.algorithm, iterations=args.iterations, seed=args.seed,
+                       border_ring=args.border_ring)
     report = quantize_superpoint(args.images, args.height, args.width, args.out, weights=args.weights,
                                  fp32_path=args.fp32, config=config, num_images=args.num_images,
                                  equalization=not args.no_equalization, verbose=args.verbose)
@@ -234,14 +235,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="the INT8 QDQ model to write (…_int8.onnx)")
     p.add_argument("--fp32", type=Path, help="quantise this FP32 ONNX as it is (default: export the deployable form)")
     p.add_argument("--weights", type=Path)
-    p.add_argument("--method", choices=("minmse", "nonoverflow", "percentile"), default="minmse",
+    p.add_argument("--method", choices=("minmse", "nonoverflow"), default="minmse",
                    help="activation calibration (default minmse)")
     p.add_argument("--algorithm", choices=("none", "adaround", "adaquant"), default="none",
                    help="fine-tune weights after calibration (amd-quark AdaRound/AdaQuant)")
     p.add_argument("--iterations", type=int, default=500, help="AdaRound/AdaQuant iterations per layer")
     p.add_argument("--num-images", type=int, help="use at most N calibration images (sampled, seeded)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-equalization", action="store_true", help="skip cross-layer equalisation")
+    p.add_argument("--no-equalization", action="store_true", help="skip the three-way equalisation")
+    p.add_argument("--border-ring", type=int, default=1,
+                   help="outlier-aware fix points of the H/8 tensors ignore this many border cells (0: off)")
     p.add_argument("--verbose", action="store_true", help="show amd-quark's own log")
     p.set_defaults(func=cmd_quantize)
 

@@ -53,7 +53,7 @@ def test_quantisation_gives_power_of_two_scales_and_zero_points(int8_model):
         assert zero.dtype == np.int8 and not zero.any()
     kinds = {t.kind for t in int8_model.tensors}
     assert kinds == {"activation", "weight", "bias"}
-    assert "BatchNorms after ReLU rewritten exactly" in " ".join(int8_model.rewrites)
+    assert "kept as per-channel affines" in " ".join(int8_model.rewrites)
 
 
 def test_check_rejects_non_power_of_two_scales(int8_model):
@@ -184,7 +184,24 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
                       sensitivity_images=1, progress=False)
     assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 dpu"}
     assert report.pairs["int8 ps"] == report.pairs["int8 ps-sparse"]
+    # INT8 keeps the matching precision of FP32 on the shipped pair (measured: 0.854 vs 0.796 at 120x160)
+    for placement in ("int8 ps", "int8 dpu"):
+        assert report.pairs[placement]["precision@3px"] >= report.pairs["fp32"]["precision@3px"] - 0.05
     assert -5 < report.tensors["semi"]["sqnr_db"] < 60
     assert report.sensitivity and {"tensor", "sqnr_semi_db", "desc_cosine"} <= set(report.sensitivity[0])
     text = format_report(report)
     assert "int8 dpu" in text and "most harmful" in text
+
+
+def test_outlier_aware_fix_points_respect_the_dpu_shift_limits(int8_model, tmp_path):
+    from superpoint_dpu.quantize.outliers import conv_shift_cuts, fix_points, interior_fix_points
+
+    model = onnx.load(int8_model.model)
+    cuts = conv_shift_cuts(model)
+    assert len(cuts) == 22 and all(0 <= cut <= 16 for _, cut in cuts)
+    calib = load_calibration_set(DATA / "tum_fr2_desk", H, W, progress=False)
+    choices = interior_fix_points(int8_model.fp32_model, model, calib.images)
+    assert {"desc_QuantizeLinear_Input", "semi_QuantizeLinear_Input"} <= set(choices)
+    for tensor, (old, new, mse_old, mse_new) in choices.items():
+        assert new >= old and mse_new <= mse_old
+        assert fix_points(model)[tensor] == old  # choosing changes nothing by itself
