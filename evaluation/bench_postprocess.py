@@ -15,11 +15,13 @@ from tqdm import tqdm
 
 from ..runtime.postprocess import PostprocessConfig, postprocess
 from ..runtime.reference import reference_postprocess
+from ..runtime.tensors import dequantize
 
 
 @dataclass
 class BenchResult:
     image: str
+    tensors: str
     height: int
     width: int
     repeats: int
@@ -34,30 +36,40 @@ class BenchResult:
         return asdict(self)
 
 
-def network_outputs(image_path, height: int, width: int, weights=None):
-    """NHWC raw heads of the torch FP32 network on ``image_path`` fitted to HxW."""
-    from ..runtime.backends import TorchBackend
+def network_outputs(image_path, height: int, width: int, weights=None, int8_model=None):
+    """(NHWC raw heads, fix points) on ``image_path`` fitted to HxW: torch FP32, or with
+    ``int8_model`` the int8 tensors of the DPU emulation (at that model's size)."""
     from ..runtime.io import read_image
-    from ..runtime.preprocess import float_input, preprocess
-    from ..runtime.preprocess import fit_to_size
+    from ..runtime.preprocess import fit_to_size, float_input, preprocess, quantize_input
+
+    if int8_model is not None:
+        from ..runtime.emulation import EmulationBackend
+
+        backend = EmulationBackend(int8_model)
+        image, _ = fit_to_size(read_image(image_path), *backend.fixed_size)
+        outputs = backend.run(quantize_input(preprocess(image).image, backend.input.fix_point))
+        return outputs, {role: info.fix_point for role, info in backend.outputs.items()}
+    from ..runtime.backends import TorchBackend
 
     image, _ = fit_to_size(read_image(image_path), height, width)
-    return TorchBackend(weights).run(float_input(preprocess(image).image))
+    return TorchBackend(weights).run(float_input(preprocess(image).image)), {}
 
 
 def run_bench(outputs, image_name: str, repeats: int = 10, rounds: int = 5, warmup: int = 2,
-              max_keypoints: int = 1000) -> BenchResult:
+              max_keypoints: int = 1000, fix_points=None) -> BenchResult:
     """Time reference, ps and ps-sparse on the same outputs; check that they agree.
 
     Each round runs every implementation ``warmup + repeats`` times in a row (the first
     ``warmup`` untimed); rounds alternate so that slow drifts of the machine hit all alike.
     """
-    semi, desc = outputs["semi"], outputs["desc"]
+    fix_points = fix_points or {}
+    # The reference works on float logits: int8 tensors are dequantised for it (outside the timing).
+    semi, desc = (dequantize(outputs[r], fix_points.get(r)) for r in ("semi", "desc"))
     configs = {m: PostprocessConfig(softmax=m, max_keypoints=max_keypoints) for m in ("ps", "ps-sparse")}
     runs = {
         "reference": lambda: reference_postprocess(semi[0], desc[0], max_keypoints=max_keypoints),
-        "ps": lambda: postprocess(outputs, {}, configs["ps"]),
-        "ps-sparse": lambda: postprocess(outputs, {}, configs["ps-sparse"]),
+        "ps": lambda: postprocess(outputs, fix_points, configs["ps"]),
+        "ps-sparse": lambda: postprocess(outputs, fix_points, configs["ps-sparse"]),
     }
     times: Dict[str, List[float]] = {k: [] for k in runs}
     stages: Dict[str, Dict[str, List[float]]] = {"ps": {}, "ps-sparse": {}}
@@ -88,7 +100,7 @@ def run_bench(outputs, image_name: str, repeats: int = 10, rounds: int = 5, warm
                                         and np.array_equal(dets["ps"].scores, dets["ps-sparse"].scores))
     median = {k: 1e3 * statistics.median(v) for k, v in times.items()}
     return BenchResult(
-        image=image_name, height=int(semi.shape[1] * 8), width=int(semi.shape[2] * 8), repeats=repeats * rounds,
+        image=image_name, tensors=str(outputs["semi"].dtype), height=int(semi.shape[1] * 8), width=int(semi.shape[2] * 8), repeats=repeats * rounds,
         keypoints=len(ref[0]), cells_evaluated=dets["ps-sparse"].cells_evaluated, median_ms=median,
         stage_ms={m: {s: 1e3 * statistics.median(v) for s, v in st.items()} for m, st in stages.items()},
         speedup={m: median["reference"] / median[m] for m in configs},
@@ -98,7 +110,7 @@ def run_bench(outputs, image_name: str, repeats: int = 10, rounds: int = 5, warm
 
 def format_table(result: BenchResult) -> str:
     lines = [
-        f"post-processing at {result.height}x{result.width}, {result.keypoints} keypoints, "
+        f"post-processing of {result.tensors} heads at {result.height}x{result.width}, {result.keypoints} keypoints, "
         f"median of {result.repeats} runs ({result.image})",
         f"{'implementation':<14} {'median ms':>10} {'speed-up':>9}  softmax / nms / descriptors ms",
         f"{'reference':<14} {result.median_ms['reference']:>10.2f} {1.0:>8.1f}x",
@@ -107,6 +119,8 @@ def format_table(result: BenchResult) -> str:
         st = result.stage_ms[m]
         lines.append(f"{m:<14} {result.median_ms[m]:>10.2f} {result.speedup[m]:>8.1f}x  "
                      f"{st['softmax']:.2f} / {st['nms']:.2f} / {st['descriptors']:.2f}")
+    lines.append(f"softmax stage: ps-sparse {result.stage_ms['ps']['softmax'] / result.stage_ms['ps-sparse']['softmax']:.2f}x "
+                 f"faster than ps")
     lines.append(f"ps-sparse evaluated {100 * result.cells_evaluated:.1f} % of the cells; identical results: "
                  + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in result.identical.items()))
     return "\n".join(lines)

@@ -14,7 +14,7 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from .ptq import QuantizationError, _values
+from .ptq import QuantizationError, _values, graph_index
 
 SHIFT_CUT_RANGE = (0, 16)
 
@@ -51,12 +51,7 @@ def set_fix_points(model, overrides: Dict[str, int]) -> None:
 
 def conv_shift_cuts(model) -> List[Tuple[str, int]]:
     """(conv, shift_cut) for every Conv whose input, weight and output are quantised."""
-    values = _values(model)
-    producers = {o: n for n in model.graph.node for o in n.output}
-    consumers: Dict[str, list] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
+    values, producers, consumers = graph_index(model)
 
     def dq_fp(name):
         node = producers.get(name)

@@ -166,6 +166,16 @@ def _values(model) -> Dict[str, np.ndarray]:
     return values
 
 
+def graph_index(model):
+    """(constant values, producer of each tensor, consumers of each tensor) of an ONNX graph."""
+    producers = {o: n for n in model.graph.node for o in n.output}
+    consumers: Dict[str, list] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    return _values(model), producers, consumers
+
+
 def _fix_point(node, values) -> int:
     """The fix point of a Q/DQ node; QuantizationError unless its scale is a power of two, zero point int8 0."""
     scale = values.get(node.input[1])
@@ -188,12 +198,7 @@ def check_dpu_quantization(model) -> List[QuantizedTensor]:
     Returns each quantised tensor (named by its float source) with its kind and fix point;
     QuantizationError on the first violation.
     """
-    values = _values(model)
-    producers = {o: n for n in model.graph.node for o in n.output}
-    consumers: Dict[str, list] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
+    values, producers, consumers = graph_index(model)
     qdq = [n for n in model.graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]
     if not qdq:
         raise QuantizationError("the quantised model has no QuantizeLinear/DequantizeLinear nodes")

@@ -125,8 +125,8 @@ def cmd_bench_postprocess(args) -> int:
     from .runtime.io import write_json_atomic
 
     image = args.image or sorted(sample_path("tum_fr2_desk").glob("*.png"))[0]
-    outputs = network_outputs(image, args.height, args.width, args.weights)
-    result = run_bench(outputs, str(image), repeats=args.repeats, rounds=args.rounds)
+    outputs, fix_points = network_outputs(image, args.height, args.width, args.weights, args.model)
+    result = run_bench(outputs, str(image), repeats=args.repeats, rounds=args.rounds, fix_points=fix_points)
     print(format_table(result))
     write_json_atomic(args.json, result.to_dict())
     print(f"wrote {args.json}")
@@ -273,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--width", type=int, default=640)
     b.add_argument("--image", type=Path, help="a real image (default: a bundled TUM frame)")
     b.add_argument("--weights", type=Path)
+    b.add_argument("--model", type=Path, help="an INT8 QDQ model: bench on its int8 heads (DPU emulation)")
     b.add_argument("--repeats", type=int, default=10, help="timed runs per round (default 10)")
     b.add_argument("--rounds", type=int, default=5, help="alternating rounds (default 5)")
     b.add_argument("--json", type=Path, default=Path("out/bench_postprocess.json"))

@@ -205,3 +205,13 @@ def test_outlier_aware_fix_points_respect_the_dpu_shift_limits(int8_model, tmp_p
     for tensor, (old, new, mse_old, mse_new) in choices.items():
         assert new >= old and mse_new <= mse_old
         assert fix_points(model)[tensor] == old  # choosing changes nothing by itself
+
+
+def test_bench_on_int8_heads_is_exact_and_sparse(int8_model):
+    from superpoint_dpu.evaluation.bench_postprocess import network_outputs, run_bench
+
+    outputs, fix_points = network_outputs(TUM[0], H, W, int8_model=int8_model.model)
+    assert outputs["semi"].dtype == np.int8 and fix_points["semi"] is not None
+    result = run_bench(outputs, "tum", repeats=1, rounds=1, warmup=0, fix_points=fix_points)
+    assert all(result.identical.values()) and result.tensors == "int8"
+    assert 0 < result.cells_evaluated < 1
