@@ -104,7 +104,7 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
 
     from ..runtime.backends import _session, describe_onnx_model
 
-    fp32_path, out_path = Path(fp32_path), Path(out_path)
+    fp32_path, out_path = Path(fp32_path).resolve(), Path(out_path).resolve()
     session = _session(fp32_path, None)
     (height, width), _ = describe_onnx_model(session, fp32_path)
     if calibration.images.shape[1:] != (height, width):
@@ -124,7 +124,9 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
             if not verbose:  # amd-quark prints large tables; keep them for the error message instead
                 stack.enter_context(contextlib.redirect_stdout(log))
                 stack.enter_context(contextlib.redirect_stderr(log))
-            ModelQuantizer(quark_config).quantize_model(str(fp32_path), tmp, reader)
+            # amd-quark writes quantized_info.csv into the working directory: give it a scratch one.
+            stack.enter_context(contextlib.chdir(stack.enter_context(tempfile.TemporaryDirectory(prefix="quark-"))))
+            ModelQuantizer(quark_config).quantize_model(str(fp32_path.resolve()), str(Path(tmp).resolve()), reader)
         if config.border_ring > 0:
             from .outliers import apply_interior_fix_points
 

@@ -189,6 +189,17 @@ def cmd_inspect(args) -> int:
     return 0 if verdict is None or verdict.ok else 1
 
 
+def cmd_compile(args) -> int:
+    from .compile.vai_c import compile_xmodel, format_command
+
+    result = compile_xmodel(args.xmodel, args.board, args.vai, args.out, args.name, dry_run=args.dry_run)
+    print(format_command(result.command))
+    if not result.dry_run:
+        print(f"compiled {result.output_path}: one DPU subgraph with the SuperPoint outputs, fingerprint "
+              f"matching the {args.board} overlay (Vitis AI {args.vai}); check it with `superpoint-dpu inspect`")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -265,6 +276,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vai", help="the Vitis AI version of the board's overlay (default: 2.5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("compile", help="compile a quantised *_int.xmodel with vai_c_xir for a board, then check it")
+    p.add_argument("--xmodel", type=Path, required=True, help="the quantised, not yet compiled *_int.xmodel")
+    p.add_argument("--board", default="kv260", help="kv260 (default), kr260, zcu102, zcu104")
+    p.add_argument("--vai", default="2.5", help="Vitis AI version of the compiler and overlay (default 2.5)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--name", default="superpoint", help="network name (the output is NAME.xmodel)")
+    p.add_argument("--dry-run", action="store_true", help="print the vai_c_xir command, run nothing")
+    p.set_defaults(func=cmd_compile)
 
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)
