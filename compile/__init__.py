@@ -16,6 +16,9 @@ _API = {
     "deployment_verdict": "inspect_xmodel",
     "format_summary": "inspect_xmodel",
     "to_json": "inspect_xmodel",
+    "compile_command": "vai_c",
+    "compile_xmodel": "vai_c",
+    "arch_path": "vai_c",
 }
 __all__ = sorted(_API)
 

@@ -18,6 +18,7 @@ _API = {
     "WeightsError": "runtime.errors",
     "ModelError": "runtime.errors",
     "BackendError": "runtime.errors",
+    "XModelError": "runtime.errors",
 }
 __all__ = sorted(_API) + ["__version__"]
 
