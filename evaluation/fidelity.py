@@ -31,6 +31,7 @@ PLACEMENTS = ("ps", "ps-sparse", "dpu")
 class FidelityReport:
     fp32_model: str
     int8_model: str
+    rounding: str
     size: List[int]
     images: int
     tensors: Dict[str, Dict[str, float]]
@@ -81,11 +82,12 @@ def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
 
 
 def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=(), max_keypoints: int = 1000,
-             sensitivity_images: int = 0, progress: bool = True) -> FidelityReport:
+             sensitivity_images: int = 0, progress: bool = True, rounding: str = "dpu") -> FidelityReport:
     """The full report. ``images``: preprocessed-size arrays at the models' size; ``pairs``:
-    HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode)."""
+    HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode); ``rounding``
+    of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even)."""
     fp32 = OnnxBackend(fp32_model)
-    int8 = EmulationBackend(int8_model, softmax_in_model=True)
+    int8 = EmulationBackend(int8_model, softmax_in_model=True, rounding=rounding)
     if fp32.fixed_size != int8.fixed_size:
         raise ModelError(f"the FP32 model takes {fp32.fixed_size} but the INT8 model {int8.fixed_size}")
     pairs = list(pairs)
@@ -113,7 +115,7 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
             cosines.extend((d8 * f32.descriptors).sum(1).tolist())
         cells.append(f8["ps-sparse"].cells_evaluated)
     report = FidelityReport(
-        str(fp32_model), str(int8_model), list(int8.fixed_size), len(pre_images), tensors,
+        str(fp32_model), str(int8_model), rounding, list(int8.fixed_size), len(pre_images), tensors,
         {k: float(np.mean(v)) for k, v in agree.items()},
         {"median": float(np.median(cosines)) if cosines else float("nan"),
          "mean": float(np.mean(cosines)) if cosines else float("nan")},
@@ -152,7 +154,7 @@ def pair_metrics(sp32: SuperPoint, sp8: SuperPoint, pairs, progress: bool = True
 def format_report(report: FidelityReport) -> str:
     t = report.tensors
     lines = [f"fidelity of {report.int8_model} against {report.fp32_model} at {report.size[0]}x{report.size[1]}, "
-             f"{report.images} images",
+             f"{report.images} images, emulation rounding {report.rounding}",
              f"semi: SQNR {t['semi']['sqnr_db']:.1f} dB (min {t['semi']['sqnr_db_min']:.1f}), max error "
              f"{t['semi']['max_error_steps']:.0f} steps of 2^-{t['semi']['fix_point']}",
              f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "

@@ -52,30 +52,37 @@ def softmax_columns(logits: np.ndarray, shift: bool = True) -> np.ndarray:
         raise ValueError("softmax_columns needs a C-contiguous array")
     if shift:
         logits -= logits.max(axis=0)
-    np.exp(logits, out=logits)
+    cv2.exp(logits, logits)  # element-wise like np.exp (same value for a cell wherever it sits), 2x faster
     points = logits[:DUSTBIN]
     points *= np.float32(1.0) / logits.sum(axis=0)
     return points
 
 
-def needs_shift(logits: np.ndarray, fix_point: Optional[int]) -> bool:
-    """Whether exp could overflow float32 without the max shift (decided on the whole map, so
-    that dense and sparse computations of a cell are the same arithmetic)."""
-    if logits.dtype == np.int8:
-        return 127.0 * 2.0 ** -(fix_point or 0) > _EXP_SAFE
+def needs_shift(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int]) -> bool:
+    """Whether exp could overflow (or a whole cell underflow) in float32 without the max shift.
+
+    Decided from each cell's largest logit (max of its best position and its dustbin) over the
+    whole map, so that dense and sparse computations of a cell are the same arithmetic.
+    """
     scale = 1.0 if fix_point is None else 2.0 ** -fix_point
-    return not (max(float(logits.max()), -float(logits.min())) * scale <= _EXP_SAFE)
+    if best.dtype == np.int8:
+        return 128.0 * scale > _EXP_SAFE
+    cell_max = np.maximum(best, dustbin)
+    return not (float(cell_max.max()) * scale <= _EXP_SAFE and float(cell_max.min()) * scale >= -_EXP_SAFE)
+
+
+def _survivors(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
+    margin = logit_margin(threshold)
+    if best.dtype == np.int8:
+        bound = math.ceil(margin * 2.0 ** fix_point - 1e-6)
+        return np.flatnonzero(best.astype(np.int16) - dustbin.astype(np.int16) >= bound)
+    scale = 1.0 if fix_point is None else 2.0 ** -fix_point
+    return np.flatnonzero((best - dustbin) * np.float32(scale) >= np.float32(margin - _LOGIT_SLACK))
 
 
 def surviving_cells(logits: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
     """Indices of the cells of channel-major logits [65, K] (int8 or float) that can reach threshold."""
-    margin = logit_margin(threshold)
-    best = logits[:DUSTBIN].max(axis=0)
-    if logits.dtype == np.int8:
-        bound = math.ceil(margin * 2.0 ** fix_point - 1e-6)
-        return np.flatnonzero(best.astype(np.int16) - logits[DUSTBIN].astype(np.int16) >= bound)
-    scale = 1.0 if fix_point is None else 2.0 ** -fix_point
-    return np.flatnonzero((best - logits[DUSTBIN]) * np.float32(scale) >= np.float32(margin - _LOGIT_SLACK))
+    return _survivors(logits[:DUSTBIN].max(axis=0), logits[DUSTBIN], fix_point, threshold)
 
 
 def _to_float(logits: np.ndarray, fix_point: Optional[int], owned: bool) -> np.ndarray:
@@ -94,10 +101,12 @@ def cell_probabilities(semi: np.ndarray, fix_point: Optional[int], threshold: fl
     sparse mode only the cells that can hold a point >= threshold.
     """
     logits = channel_major(semi)
-    shift = needs_shift(logits, fix_point)
+    best, dustbin = logits[:DUSTBIN].max(axis=0), logits[DUSTBIN]
+    shift = needs_shift(best, dustbin, fix_point)
     if sparse:
-        cells = surviving_cells(logits, fix_point, threshold)
-        rows = _to_float(np.ascontiguousarray(logits[:, cells]), fix_point, owned=True)
+        cells = _survivors(best, dustbin, fix_point, threshold)
+        # gather whole NHWC rows (contiguous) and transpose them, instead of a strided column gather
+        rows = _to_float(channel_major(semi[cells]), fix_point, owned=True)
         return cells, softmax_columns(rows, shift)
     owned = not np.shares_memory(logits, semi)
     return np.arange(logits.shape[1]), softmax_columns(_to_float(logits, fix_point, owned), shift)

@@ -166,7 +166,7 @@ def cmd_fidelity(args) -> int:
     images = [fit_to_size(read_image(p), *size)[0] for p in list_images(args.images)] if args.images else []
     pairs = list(load_pairs(args.pairs, size)) if args.pairs else []
     report = fidelity(args.fp32, args.int8, images, pairs, max_keypoints=args.max_keypoints,
-                      sensitivity_images=args.sensitivity_images)
+                      sensitivity_images=args.sensitivity_images, rounding=args.rounding)
     print(format_report(report))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -265,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", type=Path, help="a folder of images")
     p.add_argument("--pairs", type=Path, help="homography pairs in the HPatches layout")
     p.add_argument("--max-keypoints", type=int, default=1000)
+    p.add_argument("--rounding", choices=("dpu", "onnxruntime"), default="dpu",
+                   help="emulation rounding of activations: the DPU's half up (default) or onnxruntime's ties to even")
     p.add_argument("--sensitivity-images", type=int, default=2,
                    help="images for the per-tensor sensitivity table (0: skip it)")
     p.add_argument("--json", type=Path)
