@@ -12,10 +12,11 @@ _EPS = 1e-12
 
 def coarse_coordinates(xy: np.ndarray, map_height: int, map_width: int):
     """(x0, y0, x1, y1, wx, wy): neighbour cells and bilinear weights of pixel positions xy [N, 2]."""
-    cx = np.clip((np.asarray(xy[:, 0], np.float64) - 3.5) / CELL, 0.0, map_width - 1)
-    cy = np.clip((np.asarray(xy[:, 1], np.float64) - 3.5) / CELL, 0.0, map_height - 1)
-    x0 = np.minimum(np.floor(cx).astype(np.int64), max(map_width - 2, 0))
-    y0 = np.minimum(np.floor(cy).astype(np.int64), max(map_height - 2, 0))
+    # float32 is exact here: pixel coordinates below 2**20, divided by 8
+    cx = np.clip((np.asarray(xy[:, 0], np.float32) - np.float32(3.5)) * np.float32(1 / CELL), 0, map_width - 1)
+    cy = np.clip((np.asarray(xy[:, 1], np.float32) - np.float32(3.5)) * np.float32(1 / CELL), 0, map_height - 1)
+    x0 = np.minimum(cx.astype(np.int64), max(map_width - 2, 0))  # cx >= 0: truncation is floor
+    y0 = np.minimum(cy.astype(np.int64), max(map_height - 2, 0))
     x1 = np.minimum(x0 + 1, map_width - 1)
     y1 = np.minimum(y0 + 1, map_height - 1)
     return x0, y0, x1, y1, (cx - x0).astype(np.float32), (cy - y0).astype(np.float32)
