@@ -22,6 +22,7 @@ from superpoint_dpu.compile.inspect_xmodel import (BOARDS, deployment_verdict, f
                                                    to_json)
 from superpoint_dpu.compile.xmodel import GraphProto, parse_xmodel, read_xmodel
 from superpoint_dpu.runtime.errors import ConfigError, SuperPointDpuError, XModelError
+from xmodel_factory import superpoint_graph
 
 DATA = Path(__file__).parent / "data"
 XMODELS = DATA / "xmodels"
@@ -236,59 +237,6 @@ def test_unknown_board_or_version_is_refused(models):
 
 # ---------------------------------------------------------------------------------------------------------------
 # Built xmodels: a deployable SuperPoint and its variants
-
-
-def _attr(entry, value):
-    if isinstance(value, bool):
-        entry.bool_value = value
-    elif isinstance(value, int):
-        if value >= 2 ** 31:
-            entry.uint64_value = value
-        else:
-            entry.int32_value = value
-    else:
-        entry.string_value = value
-
-
-def _op(graph, name, kind, shape, inputs=(), fix_point=None, data_type=2, bit_width=8):
-    op = graph.op_node.add(op_name=name, op_type=kind)
-    if inputs:
-        op.args.add(arg_name="input", arg_ops=list(inputs))
-    t = op.output_tensor
-    t.tensor_name, t.data_type, t.tensor_bit_width = name, data_type, bit_width
-    t.tensor_dim.extend(shape)
-    if fix_point is not None:
-        _attr(t.tensor_attr["fix_point"], fix_point)
-
-
-def _subgraph(parent, name, device, ops, **attrs):
-    s = parent.subg_child.add(subgraph_name=name, op_name=ops)
-    for key, value in dict(device=device, **attrs).items():
-        _attr(s.subg_attr[key], value)
-    return s
-
-
-def superpoint_graph(h=480, w=640, fingerprint=FP_25, heads=(65, 256), softmax=True, swap=False):
-    """A compiled-xmodel look-alike: USER image, one DPU subgraph with the heads, CPU fix2float (+ softmax)."""
-    g = GraphProto(graph_name="SuperPoint")
-    _op(g, "image", "data-fix", (1, h, w, 1), fix_point=6)
-    _op(g, "image_upload", "upload", (1, h, w, 1), ["image"], fix_point=6)
-    channels = list(reversed(heads) if swap else heads)
-    for i, c in enumerate(channels):
-        _op(g, f"head{i}", "conv2d-fix", (1, h // 8, w // 8, c), ["image_upload"], fix_point=3 + 2 * i)
-        _op(g, f"head{i}_download", "download", (1, h // 8, w // 8, c), [f"head{i}"], fix_point=3 + 2 * i)
-        _op(g, f"head{i}_float", "fix2float", (1, h // 8, w // 8, c), [f"head{i}_download"], None, 4, 32)
-    if softmax:
-        semi = channels.index(65) if 65 in channels else 0
-        _op(g, "prob", "softmax", (1, h // 8, w // 8, channels[semi]), [f"head{semi}_float"], None, 4, 32)
-    root = g.subg_root
-    root.subgraph_name = "root"
-    _subgraph(root, "subgraph_image", "USER", ["image"])
-    dpu_ops = ["image_upload"] + [f"head{i}{s}" for i in range(len(channels)) for s in ("", "_download")]
-    _subgraph(root, "subgraph_dpu", "DPU", dpu_ops, dpu_fingerprint=fingerprint, dpu_name="DPUCZDX8G_ISA1_B4096")
-    cpu_ops = [f"head{i}_float" for i in range(len(channels))] + (["prob"] if softmax else [])
-    _subgraph(root, "subgraph_cpu", "CPU", cpu_ops)
-    return g
 
 
 def built(graph) -> xm.XModel:

@@ -40,23 +40,25 @@ def _subgraph(parent, name, device, ops, **attrs):
     return s
 
 
-def superpoint_graph(h=480, w=640, fingerprint=FP_25, heads=(65, 256), softmax=True):
-    """A compiled SuperPoint look-alike: input [1,h,w,1] fix 6, heads [1,h/8,w/8,c] on one DPU subgraph."""
+def superpoint_graph(h=480, w=640, fingerprint=FP_25, heads=(65, 256), softmax=True, swap=False):
+    """A compiled-xmodel look-alike: USER image, one DPU subgraph with the heads, CPU fix2float (+ softmax)."""
     g = GraphProto(graph_name="SuperPoint")
     _op(g, "image", "data-fix", (1, h, w, 1), fix_point=6)
     _op(g, "image_upload", "upload", (1, h, w, 1), ["image"], fix_point=6)
-    for i, c in enumerate(heads):
+    channels = list(reversed(heads) if swap else heads)
+    for i, c in enumerate(channels):
         _op(g, f"head{i}", "conv2d-fix", (1, h // 8, w // 8, c), ["image_upload"], fix_point=3 + 2 * i)
         _op(g, f"head{i}_download", "download", (1, h // 8, w // 8, c), [f"head{i}"], fix_point=3 + 2 * i)
         _op(g, f"head{i}_float", "fix2float", (1, h // 8, w // 8, c), [f"head{i}_download"], None, 4, 32)
     if softmax:
-        _op(g, "prob", "softmax", (1, h // 8, w // 8, heads[0]), ["head0_float"], None, 4, 32)
+        semi = channels.index(65) if 65 in channels else 0
+        _op(g, "prob", "softmax", (1, h // 8, w // 8, channels[semi]), [f"head{semi}_float"], None, 4, 32)
     root = g.subg_root
     root.subgraph_name = "root"
     _subgraph(root, "subgraph_image", "USER", ["image"])
-    dpu_ops = ["image_upload"] + [f"head{i}{s}" for i in range(len(heads)) for s in ("", "_download")]
+    dpu_ops = ["image_upload"] + [f"head{i}{s}" for i in range(len(channels)) for s in ("", "_download")]
     _subgraph(root, "subgraph_dpu", "DPU", dpu_ops, dpu_fingerprint=fingerprint, dpu_name="DPUCZDX8G_ISA1_B4096")
-    cpu_ops = [f"head{i}_float" for i in range(len(heads))] + (["prob"] if softmax else [])
+    cpu_ops = [f"head{i}_float" for i in range(len(channels))] + (["prob"] if softmax else [])
     _subgraph(root, "subgraph_cpu", "CPU", cpu_ops)
     return g
 
