@@ -102,10 +102,10 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
     """Quantise ``fp32_path`` to a QDQ ONNX at ``out_path`` (atomically) and write ``out_path``.json."""
     import onnx
 
-    from ..runtime.backends import _session, describe_onnx_model
+    from ..runtime.backends import onnx_session, describe_onnx_model
 
     fp32_path, out_path = Path(fp32_path).resolve(), Path(out_path).resolve()
-    session = _session(fp32_path, None)
+    session = onnx_session(fp32_path, None)
     (height, width), _ = describe_onnx_model(session, fp32_path)
     if calibration.images.shape[1:] != (height, width):
         raise QuantizationError(f"calibration images are {calibration.images.shape[1]}x{calibration.images.shape[2]} "

@@ -65,7 +65,7 @@ class TorchBackend:
         return {"semi": nchw_to_nhwc(semi.cpu().numpy()), "desc": nchw_to_nhwc(desc.cpu().numpy())}
 
 
-def _session(path: Path, threads: Optional[int]):
+def onnx_session(path: Path, threads: Optional[int]):
     ort = require("onnxruntime", "host")
     if not path.is_file():
         raise ModelError(f"ONNX model {path} does not exist; create one with `superpoint-dpu export`")
@@ -118,7 +118,7 @@ class OnnxBackend:
         self.fixed_size = None
         if model is not None:
             self.model_path = Path(model)
-            session = _session(self.model_path, threads)
+            session = onnx_session(self.model_path, threads)
             size, roles = describe_onnx_model(session, self.model_path)
             self._sessions[size] = (session, roles)
             self.fixed_size = size
@@ -130,7 +130,7 @@ class OnnxBackend:
                 raise BackendError(f"{self.model_path} takes {self.fixed_size[0]}x{self.fixed_size[1]} (HxW), "
                                    f"got {size[0]}x{size[1]}; export a model of that size")
             path = cached_onnx_export(self._weights, *size)
-            session = _session(path, self.threads)
+            session = onnx_session(path, self.threads)
             self._sessions[size] = (session, describe_onnx_model(session, path)[1])
         return self._sessions[size]
 

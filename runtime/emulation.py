@@ -145,12 +145,12 @@ class EmulationBackend:
     def __init__(self, model, threads: Optional[int] = None, softmax_in_model: bool = False,
                  prob_fix_point: int = PROB_FIX_POINT, rounding: str = "dpu"):
         onnx = require("onnx", "host")
-        from .backends import _session, describe_onnx_model
+        from .backends import onnx_session, describe_onnx_model
 
         if rounding not in ("dpu", "onnxruntime"):
             raise BackendError(f"rounding must be 'dpu' or 'onnxruntime', got {rounding!r}")
         self.model_path = Path(model)
-        session = _session(self.model_path, threads)
+        session = onnx_session(self.model_path, threads)
         (height, width), roles = describe_onnx_model(session, self.model_path)
         try:
             proto = onnx.load(str(self.model_path), load_external_data=False)
