@@ -2,7 +2,7 @@
 
 Names are resolved lazily (PEP 562); importing this package imports only the standard library.
 """
-import importlib
+from ..runtime.lazy import lazy_getattr
 
 _API = {
     "BOARDS": "boards",
@@ -17,8 +17,4 @@ _API = {
 }
 __all__ = sorted(_API)
 
-
-def __getattr__(name):
-    if name in _API:
-        return getattr(importlib.import_module("." + _API[name], __name__), name)
-    raise AttributeError("module {!r} has no attribute {!r}".format(__name__, name))
+__getattr__ = lazy_getattr(__name__, _API)

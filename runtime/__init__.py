@@ -3,7 +3,7 @@
 Imports numpy and OpenCV only; backends import their heavy dependency inside functions.
 Names are resolved lazily (PEP 562) so importing one submodule does not import the rest.
 """
-import importlib
+from .lazy import lazy_getattr
 
 _API = {
     "SuperPoint": "pipeline",
@@ -14,8 +14,4 @@ _API = {
 }
 __all__ = sorted(_API)
 
-
-def __getattr__(name):
-    if name in _API:
-        return getattr(importlib.import_module("." + _API[name], __name__), name)
-    raise AttributeError("module {!r} has no attribute {!r}".format(__name__, name))
+__getattr__ = lazy_getattr(__name__, _API)

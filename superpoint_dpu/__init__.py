@@ -3,7 +3,7 @@
 The public API is imported lazily (PEP 562) so that ``import superpoint_dpu.models`` in the
 Vitis AI docker, or ``superpoint_dpu.runtime`` on the board, pulls in nothing it does not need.
 """
-import importlib
+from .runtime.lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
@@ -22,8 +22,4 @@ _API = {
 }
 __all__ = sorted(_API) + ["__version__"]
 
-
-def __getattr__(name):
-    if name in _API:
-        return getattr(importlib.import_module("." + _API[name], __name__), name)
-    raise AttributeError("module {!r} has no attribute {!r}".format(__name__, name))
+__getattr__ = lazy_getattr(__name__, _API)

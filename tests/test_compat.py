@@ -4,7 +4,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCKER_SIDE = [ROOT / "models", ROOT / "runtime" / "errors.py", ROOT / "runtime" / "__init__.py",
+DOCKER_SIDE = [ROOT / "models", ROOT / "runtime" / "errors.py", ROOT / "runtime" / "__init__.py", ROOT / "runtime" / "lazy.py",
                ROOT / "superpoint_dpu" / "__init__.py"]
 
 
