@@ -17,7 +17,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[host,eval,dev]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[host,eval,qat,dev]"
 	touch $(STAMP)
 
 clean:

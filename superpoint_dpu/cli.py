@@ -288,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true", help="print the vai_c_xir command, run nothing")
     p.set_defaults(func=cmd_compile)
 
+    p = sub.add_parser("eval", help="evaluations on real data (HPatches-style metrics, visual odometry)")
+    ev = p.add_subparsers(dest="evaluation", required=True)
+
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)
     b = bench.add_parser("postprocess", help="our post-processing against the original demo's, same run")
