@@ -18,7 +18,7 @@ from .errors import BackendError, ModelError, require
 from .tensors import TensorInfo, nchw_to_nhwc
 
 SEMI_CHANNELS, DESC_CHANNELS = 65, 256
-BACKENDS = ("torch", "onnx", "int8")
+BACKENDS = ("torch", "onnx", "int8", "dpu")
 
 
 def _float_outputs() -> Dict[str, TensorInfo]:
@@ -159,7 +159,8 @@ def cached_onnx_export(weights, height: int, width: int) -> Path:
 
 def make_backend(name: str, weights=None, model=None, softmax_in_model: bool = False):
     """A backend by name: "torch" (weights), "onnx" (model file, or weights exported on demand),
-    or "int8" (the INT8 QDQ model in the DPU emulation; ``softmax_in_model`` for placement dpu)."""
+    "int8" (the INT8 QDQ model in the DPU emulation) or "dpu" (a compiled xmodel on the board's DPU);
+    ``softmax_in_model`` for placement dpu."""
     if name == "torch":
         if model is not None:
             raise BackendError("--model is for the onnx and int8 backends; the torch backend takes --weights")
@@ -172,4 +173,11 @@ def make_backend(name: str, weights=None, model=None, softmax_in_model: bool = F
         from .emulation import EmulationBackend
 
         return EmulationBackend(model, softmax_in_model=softmax_in_model)
+    if name == "dpu":
+        if model is None:
+            raise BackendError("the dpu backend needs --model MODEL.xmodel, compiled for this board "
+                               "(`superpoint-dpu compile`)")
+        from .dpu import DpuBackend
+
+        return DpuBackend(model, softmax_in_model=softmax_in_model)
     raise BackendError(f"unknown backend {name!r}; choose one of {BACKENDS}")

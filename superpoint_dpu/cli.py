@@ -8,10 +8,11 @@ from .runtime.errors import SuperPointDpuError
 
 
 def _detector_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("torch", "onnx", "int8"), default="torch",
-                        help="torch (FP32), onnx (FP32 ONNX) or int8 (INT8 QDQ model, DPU emulation)")
-    parser.add_argument("--model", type=Path, help="ONNX model for --backend onnx (default: export the weights) "
-                                                   "or INT8 QDQ model for --backend int8")
+    parser.add_argument("--backend", choices=("torch", "onnx", "int8", "dpu"), default="torch",
+                        help="torch (FP32), onnx (FP32 ONNX), int8 (INT8 QDQ model, DPU emulation) or dpu "
+                             "(a compiled xmodel on the board's DPU through pynq_dpu)")
+    parser.add_argument("--model", type=Path, help="ONNX model for --backend onnx (default: export the weights), "
+                                                   "INT8 QDQ model for --backend int8, .xmodel for --backend dpu")
     parser.add_argument("--weights", type=Path, help="weights file (default: $SUPERPOINT_DPU_WEIGHTS or the built-in)")
     parser.add_argument("--softmax", choices=("ps", "ps-sparse", "dpu"), default="ps", help="softmax placement")
     parser.add_argument("--threshold", type=float, default=0.015, help="detection threshold (default 0.015)")
@@ -174,6 +175,26 @@ def cmd_fidelity(args) -> int:
     return 0
 
 
+def _eval_size(text: str):
+    return "native" if text.strip().lower() == "native" else _size(text)
+
+
+def cmd_eval_hpatches(args) -> int:
+    from .evaluation.hpatches_eval import evaluate_hpatches, format_report
+    from .runtime.io import write_json_atomic
+
+    placements = list(dict.fromkeys(args.softmax))
+    primary = "dpu" if "dpu" in placements else placements[0]
+    sp = _pipeline(argparse.Namespace(**{**vars(args), "softmax": primary}))
+    report = evaluate_hpatches(sp, args.pairs, placements, size=args.size, top_k=args.top_k, epsilon=args.epsilon,
+                               model=str(args.model) if args.model else None)
+    print(format_report(report, per_pair=not args.means_only))
+    if args.json:
+        write_json_atomic(args.json, report.to_dict())
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_inspect(args) -> int:
     from .compile.inspect_xmodel import deployment_verdict, format_summary, to_json
     from .compile.xmodel import read_xmodel
@@ -290,6 +311,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluations on real data (HPatches-style metrics, visual odometry)")
     ev = p.add_subparsers(dest="evaluation", required=True)
+    e = ev.add_parser("hpatches", conflict_handler="resolve",
+                      help="repeatability, localisation error, homography correctness, MMA on HPatches-layout pairs")
+    e.add_argument("pairs", type=Path, help="HPatches-layout folder (SEQ/1.*, SEQ/k.*, SEQ/H_1_k), or one sequence")
+    _detector_options(e)
+    e.add_argument("--softmax", nargs="+", choices=("ps", "ps-sparse", "dpu"), default=["ps"],
+                   help="softmax placement(s); several share one backend run per image (default ps)")
+    e.add_argument("--max-keypoints", type=int, default=0,
+                   help="points kept per image before the shared-points filter; 0 = all (default)")
+    e.add_argument("--size", type=_eval_size,
+                   help="HxW: fit the images (aspect kept, centre crop, H adapted); native: as stored "
+                        "(default: the model's size, else 480x640)")
+    e.add_argument("--top-k", type=int, default=1000, help="best shared points per image (default 1000)")
+    e.add_argument("--epsilon", type=float, default=3.0, help="correctness distance in pixels (default 3)")
+    e.add_argument("--means-only", action="store_true", help="print only the means (the JSON has every pair)")
+    e.add_argument("--json", type=Path)
+    e.set_defaults(func=cmd_eval_hpatches)
 
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)

@@ -41,6 +41,18 @@ def boat_features(torch_backend):
     return sp.detect(BOAT / "1.png"), sp.detect(BOAT / "2.png")
 
 
+INT8_SIZE = (120, 160)
+
+
+@pytest.fixture(scope="session")
+def int8_model(tmp_path_factory, weights_path):
+    """The PtqReport of an INT8 QDQ model quantised once per session at 120x160 on the bundled TUM frames."""
+    from superpoint_dpu.quantize.ptq import quantize_superpoint
+
+    out = tmp_path_factory.mktemp("int8") / "sp_int8.onnx"
+    return quantize_superpoint([DATA / "tum_fr2_desk"], *INT8_SIZE, out, weights=weights_path, progress=False)
+
+
 def quantized(array: np.ndarray, fix_point: int) -> np.ndarray:
     """int8 version of a float tensor on the 2^-fix_point grid (half up, saturated)."""
     return np.clip(np.floor(array * 2.0 ** fix_point + 0.5), -128, 127).astype(np.int8)

@@ -22,13 +22,6 @@ from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess, quantize_
 H, W = 120, 160
 
 
-@pytest.fixture(scope="module")
-def int8_model(tmp_path_factory, weights_path):
-    out = tmp_path_factory.mktemp("int8") / "sp_int8.onnx"
-    report = quantize_superpoint([DATA / "tum_fr2_desk"], H, W, out, weights=weights_path, progress=False)
-    return report
-
-
 def test_deployable_form_is_exact_on_real_images(torch_backend):
     net = torch_backend.network
     for path in TUM[:2]:

@@ -40,25 +40,37 @@ def _subgraph(parent, name, device, ops, **attrs):
     return s
 
 
-def superpoint_graph(h=480, w=640, fingerprint=FP_25, heads=(65, 256), softmax=True, swap=False):
-    """A compiled-xmodel look-alike: USER image, one DPU subgraph with the heads, CPU fix2float (+ softmax)."""
+def superpoint_graph(h=480, w=640, fingerprint=FP_25, heads=(65, 256), softmax=True, swap=False,
+                     input_fix_point=6, fix_points=None, softmax_fix_point=None):
+    """A compiled-xmodel look-alike: USER image, one DPU subgraph with the heads, CPU fix2float (+ softmax,
+    + float2fix to ``softmax_fix_point`` when given). ``fix_points`` maps a head's channel count to its fix point
+    (default: 3 + 2 * position)."""
     g = GraphProto(graph_name="SuperPoint")
-    _op(g, "image", "data-fix", (1, h, w, 1), fix_point=6)
-    _op(g, "image_upload", "upload", (1, h, w, 1), ["image"], fix_point=6)
+    _op(g, "image", "data-fix", (1, h, w, 1), fix_point=input_fix_point)
+    _op(g, "image_upload", "upload", (1, h, w, 1), ["image"], fix_point=input_fix_point)
     channels = list(reversed(heads) if swap else heads)
     for i, c in enumerate(channels):
-        _op(g, f"head{i}", "conv2d-fix", (1, h // 8, w // 8, c), ["image_upload"], fix_point=3 + 2 * i)
-        _op(g, f"head{i}_download", "download", (1, h // 8, w // 8, c), [f"head{i}"], fix_point=3 + 2 * i)
+        fp = (fix_points or {}).get(c, 3 + 2 * i)
+        _op(g, f"head{i}", "conv2d-fix", (1, h // 8, w // 8, c), ["image_upload"], fix_point=fp)
+        _op(g, f"head{i}_download", "download", (1, h // 8, w // 8, c), [f"head{i}"], fix_point=fp)
         _op(g, f"head{i}_float", "fix2float", (1, h // 8, w // 8, c), [f"head{i}_download"], None, 4, 32)
+    cpu_extra = []
     if softmax:
         semi = channels.index(65) if 65 in channels else 0
         _op(g, "prob", "softmax", (1, h // 8, w // 8, channels[semi]), [f"head{semi}_float"], None, 4, 32)
+        g.op_node[-1].op_attr["axis"].int32_value = -1
+        cpu_extra.append("prob")
+        if softmax_fix_point is not None:
+            _op(g, "prob_fix", "float2fix", (1, h // 8, w // 8, channels[semi]), ["prob"], softmax_fix_point)
+            g.op_node[-1].op_attr["fix_point"].int32_value = softmax_fix_point
+            g.op_node[-1].op_attr["round_mode"].string_value = "DPU_ROUND"
+            cpu_extra.append("prob_fix")
     root = g.subg_root
     root.subgraph_name = "root"
     _subgraph(root, "subgraph_image", "USER", ["image"])
     dpu_ops = ["image_upload"] + [f"head{i}{s}" for i in range(len(channels)) for s in ("", "_download")]
     _subgraph(root, "subgraph_dpu", "DPU", dpu_ops, dpu_fingerprint=fingerprint, dpu_name="DPUCZDX8G_ISA1_B4096")
-    cpu_ops = [f"head{i}_float" for i in range(len(channels))] + (["prob"] if softmax else [])
+    cpu_ops = [f"head{i}_float" for i in range(len(channels))] + cpu_extra
     _subgraph(root, "subgraph_cpu", "CPU", cpu_ops)
     return g
 
