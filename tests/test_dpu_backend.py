@@ -223,3 +223,23 @@ def test_dpu_backend_by_name(fakes, emulation, tmp_path):
     assert backend.name == "dpu" and "prob" in backend.outputs
     with pytest.raises(BackendError, match="needs --model"):
         make_backend("dpu")
+
+
+def test_choose_backend_takes_the_dpu_on_a_board_and_the_emulation_elsewhere(fakes, emulation, tmp_path,
+                                                                            monkeypatch, int8_model):
+    from superpoint_dpu.runtime.choose import choose_backend
+
+    monkeypatch.setenv("FAKE_VART_INT8_MODEL", str(int8_model.model))
+    on_board = choose_backend(xmodel=_xmodel(tmp_path, emulation))
+    assert on_board.kind == "dpu" and "DPU on the kv260" in on_board.reason
+    ref = SuperPoint(emulation).detect(_image())
+    got = SuperPoint(on_board.backend).detect(_image())
+    np.testing.assert_array_equal(got.keypoints, ref.keypoints)
+    with pytest.raises(XModelError, match="fingerprint"):
+        choose_backend(xmodel=_xmodel(tmp_path, emulation, fingerprint=FP_30))
+    with pytest.raises(Exception, match="does not exist"):
+        choose_backend(xmodel=tmp_path / "missing.xmodel")
+    monkeypatch.setitem(sys.modules, "pynq_dpu", None)
+    monkeypatch.setattr("importlib.util.find_spec", lambda name: None)
+    off_board = choose_backend(int8_model=int8_model.model)
+    assert off_board.kind == "int8" and "pynq_dpu is not installed" in off_board.reason

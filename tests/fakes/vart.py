@@ -8,9 +8,11 @@
   inputs the conversion truncates and wraps: ``(int8)(x * 2**fp)``. It is synchronous and returns
   ``(job_id, status)``; ``wait`` takes that tuple.
 - What the DPU computes is ``network``: a callable int8 NHWC input -> {output tensor name: int8 array}, set by the
-  test; by default a deterministic function of the input.
+  test; else, with $FAKE_VART_INT8_MODEL naming an INT8 QDQ model, that model in the emulation backend (outputs
+  matched by channel count; for notebooks run on the fake board); else a deterministic function of the input.
 """
 import itertools
+import os
 
 import numpy as np
 
@@ -36,6 +38,19 @@ class Tensor:
         if key != "fix_point" or self._fix_point is None:
             raise RuntimeError(f"tensor {self.name} has no attribute {key}")
         return self._fix_point
+
+
+def _emulated(path, outputs):
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+
+    emu = EmulationBackend(path)
+    role = {65: "semi", 256: "desc"}
+
+    def compute(x):
+        out = emu.run(x)
+        return {t.name: out[role[t.dims[-1]]] for t in outputs}
+
+    return compute
 
 
 def _default_network(x, outputs):
@@ -94,7 +109,10 @@ class Runner:
             fp = self.inputs[0].get_attr("fix_point")
             x = (x * 2.0 ** fp).astype(np.int64).astype(np.int8)  # truncation, then wrap-around
         x = x.reshape(self.inputs[0].dims)
-        result = (network or (lambda a: _default_network(a, self.outputs)))(x)
+        if network is None and os.environ.get("FAKE_VART_INT8_MODEL") and not hasattr(self, "_emulation"):
+            self._emulation = _emulated(os.environ["FAKE_VART_INT8_MODEL"], self.outputs)
+        compute = network or getattr(self, "_emulation", None) or (lambda a: _default_network(a, self.outputs))
+        result = compute(x)
         for buf, t in zip(outputs, self.outputs):
             q = np.asarray(result[t.name], np.int8).reshape(t.dims)
             flat = buf.reshape(-1)

@@ -1,0 +1,81 @@
+"""Pick the backend for where the code runs: the DPU on a board with pynq_dpu, else the INT8 emulation.
+
+The notebooks and the board scripts call ``choose_backend`` so that the same cell runs on a KV260 and on a PC;
+``BackendChoice.reason`` says which backend was taken and why (a notebook's first output).
+
+Board-side module: numpy only at import; the backends import what they need.
+"""
+import importlib.util
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+from .errors import ConfigError, SuperPointDpuError
+from .io import PathLike
+
+XMODEL_ENV = "SUPERPOINT_DPU_XMODEL"  # the compiled xmodel on the board
+INT8_ENV = "SUPERPOINT_DPU_INT8"  # an INT8 QDQ model for the emulation
+DEFAULT_XMODEL = "superpoint_kv260.xmodel"
+
+
+@dataclass
+class BackendChoice:
+    """The backend, its kind ("dpu" or "int8"), why it was chosen, and what it says about itself."""
+
+    backend: object
+    kind: str
+    reason: str
+    notes: List[str] = field(default_factory=list)
+
+    @property
+    def fixed_size(self) -> Tuple[int, int]:
+        return tuple(self.backend.fixed_size)
+
+    def __str__(self) -> str:
+        return "\n".join([self.reason] + self.notes)
+
+
+def board_present() -> Tuple[bool, str]:
+    """(True, board) where pynq_dpu is importable and a supported board is detected; (False, why not) otherwise."""
+    from ..overlays.boards import detect_board
+
+    if importlib.util.find_spec("pynq_dpu") is None:
+        return False, "pynq_dpu is not installed (it exists only on the board)"
+    try:
+        return True, detect_board().name
+    except ConfigError as exc:
+        return False, f"pynq_dpu is installed but no supported board was detected ({exc})"
+
+
+def choose_backend(xmodel: Optional[PathLike] = None, int8_model: Optional[PathLike] = None,
+                   softmax_in_model: bool = True, size: Tuple[int, int] = (480, 640), weights=None,
+                   threads: int = 1) -> BackendChoice:
+    """The DPU backend on a board (``xmodel``, else $SUPERPOINT_DPU_XMODEL, else ./superpoint_kv260.xmodel), else
+    the INT8 emulation (``int8_model``, else $SUPERPOINT_DPU_INT8, else the cached model of ``weights`` at
+    ``size``, quantised once on the bundled frames). On the board every pre-check of DpuBackend applies."""
+    on_board, what = board_present()
+    if on_board:
+        from .dpu import DpuBackend
+
+        path = Path(xmodel or os.environ.get(XMODEL_ENV) or DEFAULT_XMODEL)
+        if not path.is_file():
+            raise ConfigError(f"on the {what} the DPU backend needs the compiled xmodel, and {path} does not exist: "
+                              f"copy the xmodel compiled for {what} there, or set ${XMODEL_ENV}")
+        backend = DpuBackend(path, board=what, threads=threads, softmax_in_model=softmax_in_model)
+        return BackendChoice(backend, "dpu", f"backend: DPU on the {what} ({path.name}), through pynq_dpu",
+                             list(backend.notes))
+    from .emulation import EmulationBackend
+
+    model = int8_model or os.environ.get(INT8_ENV)
+    if model is None:
+        try:
+            from ..evaluation.demo import cached_int8_model
+
+            model = cached_int8_model(weights, *size)
+        except SuperPointDpuError as exc:
+            raise ConfigError(f"not on a board ({what}) and no INT8 model for the emulation: {exc}") from exc
+    backend = EmulationBackend(model, softmax_in_model=softmax_in_model)
+    h, w = backend.fixed_size
+    return BackendChoice(backend, "int8", f"backend: INT8 DPU emulation in onnxruntime ({Path(model).name}, "
+                         f"{h}x{w}), because {what}; the same code uses the DPU on a board")
