@@ -21,8 +21,7 @@ from ..runtime.errors import ModelError, SuperPointDpuError
 from ..runtime.pipeline import SuperPoint
 from ..runtime.preprocess import float_input, preprocess, quantize_input
 from ..runtime.tensors import dequantize
-from .homography import homography_correctness, match_errors
-from .matching import match_descriptors
+from .detector_metrics import matching_metrics
 
 PLACEMENTS = ("ps", "ps-sparse", "dpu")
 
@@ -72,12 +71,9 @@ def tensor_fidelity(fp32: OnnxBackend, int8: EmulationBackend, images: Sequence[
 
 
 def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
-    m = match_descriptors(features1.descriptors, features2.descriptors)
-    errors = match_errors(features1.keypoints, features2.keypoints, m.pairs, h)
-    row = {"keypoints": (len(features1) + len(features2)) / 2, "matches": len(m)}
-    for t in (1, 3):
-        row[f"precision@{t}px"] = float(np.mean(errors <= t)) if len(errors) else 0.0
-    row.update(homography_correctness(features1.keypoints, features2.keypoints, m.pairs, h, height, width, (3.0,)))
+    row = {"keypoints": (len(features1) + len(features2)) / 2}
+    row.update(matching_metrics(features1.keypoints, features1.descriptors, features2.keypoints,
+                                features2.descriptors, h, height, width, correctness_thresholds=(3.0,)))
     return row
 
 

@@ -28,6 +28,11 @@ class HomographyPair:
     image2: np.ndarray
     h: np.ndarray
 
+    @property
+    def sequence(self) -> str:
+        """The sequence folder ("v_graffiti"; HPatches prefixes i_ illumination, v_ viewpoint)."""
+        return self.name.rsplit("/", 1)[0]
+
 
 def _image(folder: Path, stem: str) -> Optional[Path]:
     for suffix in IMAGE_SUFFIXES:
@@ -58,12 +63,19 @@ def list_pairs(root) -> List[Tuple[str, Path, Path, Path]]:
     return pairs
 
 
+def load_pair(entry: Tuple[str, Path, Path, Path], size: Optional[Tuple[int, int]] = None) -> HomographyPair:
+    """One pair of ``list_pairs``; with ``size`` (H, W) both images are fitted to it and H adapted
+    (H' = T2 H T1^-1), without it (``native``) the images and H are as stored."""
+    name, p1, p2, h_file = entry
+    im1, im2, h = read_image(p1), read_image(p2), read_homography(h_file)
+    if size is not None:
+        im1, t1 = fit_to_size(im1, *size)
+        im2, t2 = fit_to_size(im2, *size)
+        h = t2 @ h @ np.linalg.inv(t1)
+    return HomographyPair(name, im1, im2, h / h[2, 2])
+
+
 def load_pairs(root, size: Optional[Tuple[int, int]] = None) -> Iterator[HomographyPair]:
     """The pairs under ``root``; with ``size`` (H, W) each image is fitted to it and H adapted."""
-    for name, p1, p2, h_file in list_pairs(root):
-        im1, im2, h = read_image(p1), read_image(p2), read_homography(h_file)
-        if size is not None:
-            im1, t1 = fit_to_size(im1, *size)
-            im2, t2 = fit_to_size(im2, *size)
-            h = t2 @ h @ np.linalg.inv(t1)
-        yield HomographyPair(name, im1, im2, h / h[2, 2])
+    for entry in list_pairs(root):
+        yield load_pair(entry, size)

@@ -70,6 +70,7 @@ def onnx_session(path: Path, threads: Optional[int]):
     if not path.is_file():
         raise ModelError(f"ONNX model {path} does not exist; create one with `superpoint-dpu export`")
     options = ort.SessionOptions()
+    options.log_severity_level = 3  # errors only: QDQ models make it list every folded initializer
     if threads:
         options.intra_op_num_threads = threads
     try:

@@ -189,6 +189,7 @@ def _session_from_proto(model, threads: Optional[int]):
     import onnxruntime as ort
 
     options = ort.SessionOptions()
+    options.log_severity_level = 3  # errors only: QDQ models make it list every folded initializer
     if threads:
         options.intra_op_num_threads = threads
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])

@@ -1,0 +1,152 @@
+"""`superpoint-dpu eval hpatches`: detector and matching metrics over HPatches-layout pairs.
+
+Runs one pipeline (any backend) over every pair, one backend run per image for all the softmax
+placements asked for (``SuperPoint.detect_placements``), scores each placement with
+``detector_metrics.pair_metrics`` and reports per-pair rows, the means per configuration (and per
+HPatches subset, i_ illumination / v_ viewpoint, when the sequences are named that way), as JSON
+and as a table next to the paper's Table I.
+
+Resize modes (EVALUATION.md): ``fit`` to HxW (aspect ratio kept, centre crop, H adapted; the
+default, 480x640 or the size of a fixed-size model) or ``native`` (as stored; the pipeline crops
+to multiples of 8 and keeps the offset, so H is unchanged).
+"""
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+from tqdm import tqdm
+
+from ..runtime.errors import ConfigError
+from ..runtime.postprocess import PLACEMENTS
+from .detector_metrics import CORRECTNESS_THRESHOLDS, aggregate, pair_metrics
+from .hpatches import list_pairs, load_pair
+
+DEFAULT_SIZE = (480, 640)
+SUBSETS = {"i_": "illumination", "v_": "viewpoint"}
+# The paper's Table I (HPatches, 640x480, MagicLeap weights): repeatability, localisation error, H@3px.
+PAPER_TABLE_I = {"FP32": (0.574, 1.17, 0.82), "INT8": (0.565, 1.18, 0.81)}
+
+Size = Union[None, str, Tuple[int, int]]
+
+
+@dataclass
+class HpatchesReport:
+    """Per-pair rows ({"pair", "size1", "size2", configuration: metrics}) and means per configuration."""
+
+    root: str
+    backend: str
+    model: Optional[str]
+    mode: str
+    size: Optional[List[int]]
+    top_k: int
+    epsilon: float
+    configurations: List[str]
+    rows: List[Dict] = field(default_factory=list)
+    means: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    subsets: Dict[str, Dict[str, Dict[str, float]]] = field(default_factory=dict)
+
+    def to_dict(self) -> Dict:
+        """Plain JSON: non-finite numbers (no correct detection, no homography) become null."""
+        return _finite(asdict(self))
+
+
+def _finite(value):
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def resolve_size(requested: Size, fixed: Optional[Tuple[int, int]]) -> Optional[Tuple[int, int]]:
+    """The fit size (H, W), or None for native. ``requested``: None (the model's size, else 480x640),
+    "native", or (H, W); a fixed-size model takes only its own size."""
+    if requested is None:
+        return tuple(fixed) if fixed is not None else DEFAULT_SIZE
+    if requested == "native":
+        if fixed is not None:
+            raise ConfigError(f"this model is fixed at {fixed[0]}x{fixed[1]} (HxW) and cannot run the images at "
+                              f"their native size; drop --size native (the pairs are then fitted to the model)")
+        return None
+    height, width = requested
+    if height <= 0 or width <= 0 or height % 8 or width % 8:
+        raise ConfigError(f"the evaluation size must be positive multiples of 8 (HxW), got {height}x{width}")
+    if fixed is not None and (height, width) != tuple(fixed):
+        raise ConfigError(f"this model is fixed at {fixed[0]}x{fixed[1]} (HxW) but --size {height}x{width} was "
+                          f"asked for; use --size {fixed[0]}x{fixed[1]} or a model of that size")
+    return height, width
+
+
+def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size = None, top_k: int = 1000,
+                      epsilon: float = 3.0, progress: bool = True, model: Optional[str] = None) -> HpatchesReport:
+    """Score ``sp`` (a SuperPoint pipeline; set max_keypoints=None so that the top-k comes after the
+    shared-points filter) on every pair under ``root`` for each placement."""
+    placements = list(dict.fromkeys(placements))
+    bad = [p for p in placements if p not in PLACEMENTS]
+    if not placements or bad:
+        raise ConfigError(f"softmax placements must be among {PLACEMENTS}, got {list(placements)}")
+    if top_k <= 0:
+        raise ConfigError(f"--top-k must be positive, got {top_k}")
+    if not epsilon > 0:
+        raise ConfigError(f"the correctness distance epsilon must be positive, got {epsilon}")
+    fit = resolve_size(size, getattr(sp.backend, "fixed_size", None))
+    backend = getattr(sp.backend, "name", type(sp.backend).__name__)
+    configs = [f"{backend} {p}" for p in placements]
+    entries = list_pairs(root)
+    report = HpatchesReport(str(root), backend, model, "native" if fit is None else "fit",
+                            None if fit is None else list(fit), top_k, float(epsilon), configs)
+    for entry in tqdm(entries, desc="hpatches", unit="pair", disable=not progress):
+        pair = load_pair(entry, fit)
+        size1, size2 = pair.image1.shape[:2], pair.image2.shape[:2]
+        feats1 = sp.detect_placements(pair.image1, placements)
+        feats2 = sp.detect_placements(pair.image2, placements)
+        row = {"pair": pair.name, "size1": list(size1), "size2": list(size2)}
+        for config, p in zip(configs, placements):
+            row[config] = pair_metrics(feats1[p], feats2[p], pair.h, size1, size2, top_k, epsilon)
+        report.rows.append(row)
+    report.means = {c: aggregate([r[c] for r in report.rows], epsilon) for c in configs}
+    for prefix, subset in SUBSETS.items():
+        rows = [r for r in report.rows if r["pair"].startswith(prefix)]
+        if rows and len(rows) < len(report.rows):
+            report.subsets[subset] = {c: aggregate([r[c] for r in rows], epsilon) for c in configs}
+    return report
+
+
+def _mean_line(label: str, m: Dict[str, float]) -> str:
+    hom = " ".join(f"{m[f'homography@{e:g}px']:>6.3f}" for e in CORRECTNESS_THRESHOLDS)
+    return (f"{label:<18} {m['pairs']:>5} {m['keypoints']:>7.1f} {m['repeatability']:>6.3f} "
+            f"{m['localisation_error']:>6.3f} {hom} {m['matching_precision']:>6.3f} {m['matches']:>7.1f} "
+            f"{m['MMA@1px']:>6.3f} {m['MMA@3px']:>6.3f}")
+
+
+def format_report(report: HpatchesReport, per_pair: bool = True) -> str:
+    """The per-pair table (optional), the means per configuration and subset, and the paper's anchors."""
+    where = "native size (crop to multiples of 8)" if report.size is None else \
+        f"fitted to {report.size[0]}x{report.size[1]} (aspect kept, centre crop)"
+    lines = [f"HPatches metrics on {report.root}: {len(report.rows)} pairs, {where}, top-{report.top_k} shared "
+             f"points, eps {report.epsilon:g} px, backend {report.backend}"
+             + (f" ({report.model})" if report.model else "")]
+    if per_pair:
+        lines.append(f"{'pair':<28} {'configuration':<18} {'kp1':>5} {'kp2':>5} {'rep':>6} {'loc':>6} "
+                     f"{'H@3':>4} {'matches':>7} {'prec@' + format(report.epsilon, 'g'):>7}")
+        eps_key = f"precision@{report.epsilon:g}px"
+        for row in report.rows:
+            for config in report.configurations:
+                r = row[config]
+                lines.append(f"{row['pair']:<28} {config:<18} {r['keypoints1']:>5} {r['keypoints2']:>5} "
+                             f"{r['repeatability']:>6.3f} {r['localisation_error']:>6.3f} "
+                             f"{r['homography@3px']:>4.0f} {r['matches']:>7} {r[eps_key]:>7.3f}")
+    head = (f"{'mean':<18} {'pairs':>5} {'kp':>7} {'rep':>6} {'loc':>6} "
+            + " ".join(f"{'H@' + format(e, 'g'):>6}" for e in CORRECTNESS_THRESHOLDS)
+            + f" {'prec':>6} {'matches':>7} {'MMA@1':>6} {'MMA@3':>6}")
+    lines.append(head)
+    lines.extend(_mean_line(c, m) for c, m in report.means.items())
+    for subset, means in report.subsets.items():
+        lines.extend(_mean_line(f"{c} ({subset[0]})", m) for c, m in means.items())
+    lines.append("rep: repeatability; loc: localisation error [px]; H@e: homography correctness; prec: pooled "
+                 "matching precision at eps; MMA@t: mean over pairs of the fraction of matches within t px")
+    lines.append("paper Table I (HPatches, 640x480, MagicLeap weights; other weights and pairs than here): "
+                 + "; ".join(f"{k} rep {v[0]:.3f}, loc {v[1]:.2f} px, H@3 {v[2]:.2f}" for k, v in PAPER_TABLE_I.items()))
+    return "\n".join(lines)
