@@ -33,19 +33,22 @@ POOL_AFTER = ("conv1b", "conv2b", "conv3b")
 HEADS = (("convPa", "convPb"), ("convDa", "convDb"))
 
 
-class ChannelAffine(nn.Conv2d):
-    """a * x + b per channel, as a depthwise 1x1 conv (a DPU op)."""
-
-    def __init__(self, scale: torch.Tensor, shift: torch.Tensor):
-        channels = scale.numel()
-        super().__init__(channels, channels, 1, groups=channels, bias=True)
-        with torch.no_grad():
-            self.weight.copy_(scale.reshape(-1, 1, 1, 1))
-            self.bias.copy_(shift.reshape(-1))
+def channel_affine(scale: torch.Tensor, shift: torch.Tensor) -> nn.Conv2d:
+    """a * x + b per channel, as a plain depthwise 1x1 ``nn.Conv2d`` (a DPU op; vai_q_pytorch's QatProcessor
+    refuses subclasses of torch's modules)."""
+    channels = scale.numel()
+    conv = nn.Conv2d(channels, channels, 1, groups=channels, bias=True)
+    with torch.no_grad():
+        conv.weight.copy_(scale.reshape(-1, 1, 1, 1))
+        conv.bias.copy_(shift.reshape(-1))
+    return conv
 
 
 class DeployableSuperPoint(nn.Module):
     """conv -> ReLU [-> affine] units, max-pools after conv1b/2b/3b, heads Pa->Pb and Da->Db.
+
+    Every op is its own module, used once (a ReLU per unit, a max-pool per pool), as vai_q_pytorch's
+    QatProcessor requires; none holds parameters, so the state-dict keys are those of the convs and affines.
 
     Output: (semi [B, 65, H/8, W/8], desc [B, 256, H/8, W/8]), like the source network.
     ``affines`` holds the per-channel (scale, shift) after the ReLU of each unit that has one.
@@ -56,13 +59,14 @@ class DeployableSuperPoint(nn.Module):
     def __init__(self, convs: Dict[str, nn.Conv2d], affines: Dict[str, Tuple[torch.Tensor, torch.Tensor]]):
         super().__init__()
         self.convs = nn.ModuleDict(OrderedDict((k, convs[k]) for k in BACKBONE + HEADS[0] + HEADS[1]))
-        self.adds = nn.ModuleDict(OrderedDict((k, ChannelAffine(*v)) for k, v in affines.items()))
-        self.relu = nn.ReLU(inplace=False)
-        self.pool = nn.MaxPool2d(kernel_size=2, stride=2)
+        self.adds = nn.ModuleDict(OrderedDict((k, channel_affine(*v)) for k, v in affines.items()))
+        units = BACKBONE + (HEADS[0][0], HEADS[1][0])
+        self.relus = nn.ModuleDict(OrderedDict((k, nn.ReLU(inplace=False)) for k in units))
+        self.pools = nn.ModuleDict(OrderedDict((k, nn.MaxPool2d(kernel_size=2, stride=2)) for k in POOL_AFTER))
 
     def unit(self, name: str, x: torch.Tensor) -> torch.Tensor:
         """conv -> ReLU, then the unit's affine if it has one."""
-        x = self.relu(self.convs[name](x))
+        x = self.relus[name](self.convs[name](x))
         if name in self.adds:
             x = self.adds[name](x)
         return x
@@ -71,8 +75,8 @@ class DeployableSuperPoint(nn.Module):
         x = image
         for name in BACKBONE:
             x = self.unit(name, x)
-            if name in POOL_AFTER:
-                x = self.pool(x)
+            if name in self.pools:
+                x = self.pools[name](x)
         semi = self.convs["convPb"](self.unit("convPa", x))
         desc = self.convs["convDb"](self.unit("convDa", x))
         return semi, desc

@@ -5,7 +5,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER_SIDE = [ROOT / "models", ROOT / "runtime" / "errors.py", ROOT / "runtime" / "__init__.py", ROOT / "runtime" / "lazy.py",
-               ROOT / "superpoint_dpu" / "__init__.py"]
+               ROOT / "superpoint_dpu" / "__init__.py", ROOT / "quantize" / "vitis.py"]
 
 
 def test_docker_side_code_parses_on_python_3_7():
