@@ -105,6 +105,19 @@ def prepare(weights=None, equalization: bool = True, probe=None) -> Prepared:
 # vai_q_pytorch
 
 
+def docker_instructions(images: str = "/path/to/calibration/images", size: Tuple[int, int] = (480, 640),
+                        weights: str = "build/weights.pth", out: str = "build/vitis", board: str = DEFAULT_BOARD,
+                        mode: str = "ptq") -> str:
+    """Shell lines that quantise in the Vitis AI docker from the root of this checkout (docs/VITIS_DOCKER.md)."""
+    return "\n".join([
+        f"  docker run -it --rm -v \"$PWD\":/workspace -v {images}:/calib:ro -w /workspace "
+        f"xilinx/vitis-ai-cpu:{DEFAULT_VAI} bash",
+        "  conda activate vitis-ai-pytorch",
+        f"  python quantize/vitis.py {mode} --weights {weights} --images /calib --size {size[0]}x{size[1]} "
+        f"--board {board} --out {out}",
+    ])
+
+
 def import_nndct():
     """``pytorch_nndct``, or VaiQuantizerNotFoundError saying how to get into the Vitis AI docker."""
     try:
@@ -112,10 +125,8 @@ def import_nndct():
     except ImportError as exc:
         raise VaiQuantizerNotFoundError(
             f"pytorch_nndct (vai_q_pytorch) cannot be imported ({exc}); it exists only inside the Vitis AI docker. "
-            f"From the root of this checkout run `docker run -it --rm -v \"$PWD\":/workspace -w /workspace "
-            f"xilinx/vitis-ai-cpu:{DEFAULT_VAI} bash`, then `conda activate vitis-ai-pytorch` and "
-            "`python quantize/vitis.py ptq ...` (docs/VITIS_DOCKER.md). On the PC without the docker, "
-            "`superpoint-dpu quantize` gives the equivalent INT8 ONNX model") from exc
+            "From the root of this checkout run:\n" + docker_instructions() + "\n(docs/VITIS_DOCKER.md). On the PC "
+            "without the docker, `superpoint-dpu quantize` gives the equivalent INT8 ONNX model") from exc
     return pytorch_nndct
 
 

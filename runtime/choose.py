@@ -79,3 +79,18 @@ def choose_backend(xmodel: Optional[PathLike] = None, int8_model: Optional[PathL
     h, w = backend.fixed_size
     return BackendChoice(backend, "int8", f"backend: INT8 DPU emulation in onnxruntime ({Path(model).name}, "
                          f"{h}x{w}), because {what}; the same code uses the DPU on a board")
+
+
+def comparison_backends(choice: BackendChoice, weights=None) -> Tuple[dict, List[str]]:
+    """({label: backend}, notes): the chosen INT8 backend, plus FP32 PyTorch where torch is installed (the PC;
+    the board has no torch), for FP32-against-INT8 tables."""
+    label = "INT8 DPU" if choice.kind == "dpu" else "INT8 emulation"
+    backends, notes = {label: choice.backend}, []
+    if importlib.util.find_spec("torch") is None:
+        notes.append("FP32 skipped: PyTorch is not installed here (on the board it never is); run this on a PC "
+                     "for the FP32 rows")
+        return backends, notes
+    from .backends import TorchBackend
+
+    backends = {"FP32 torch": TorchBackend(weights), **backends}
+    return backends, notes
