@@ -4,50 +4,17 @@ What pynq_dpu 2.5 does with a compiled xmodel (docs/VITIS_AI_NOTES.md): it takes
 there is exactly one, silently drops CPU subgraphs, and VART aborts the whole process when the DPU subgraph's
 fingerprint does not match the overlay's. Each of these is checked here, before the file reaches VART.
 
-Board-side module: imports only the standard library (and xmodel.py: numpy, protobuf).
+Board-side module: imports only the standard library (and xmodel.py: numpy, protobuf; overlays/boards.py).
 """
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
+from ..overlays.boards import B4096_FINGERPRINTS, BOARDS, BoardOverlay, get_board
 from ..runtime.errors import ConfigError
 from .xmodel import XModel, XSubgraph, XTensor
 
 SEMI_CHANNELS, DESC_CHANNELS, CELL = 65, 256, 8
-
-# Fingerprint vai_c_xir writes for DPUCZDX8G_ISA1_B4096, per Vitis AI version (3.x adds argmax, bit 30).
-B4096_FINGERPRINTS = {"2.5": 0x101000016010407, "3.0": 0x101000056010407, "3.5": 0x101000056010407}
-
-
-@dataclass(frozen=True)
-class Board:
-    """A board's prebuilt DPU overlay: the DPU configuration, and the fingerprint each Vitis AI version writes."""
-
-    name: str
-    dpu: str
-    cores: int
-    overlay_vitis_ai: str  # the Vitis AI release the prebuilt overlay (DPU-PYNQ) belongs to
-    fingerprints: Dict[str, int] = field(hash=False)
-
-    def expected_fingerprint(self, vitis_ai: Optional[str] = None) -> int:
-        return self.fingerprints[vitis_ai or self.overlay_vitis_ai]
-
-    def versions_of(self, fingerprint: int) -> List[str]:
-        """The Vitis AI versions whose compiler writes ``fingerprint`` for this board's DPU."""
-        return [v for v, fp in self.fingerprints.items() if fp == fingerprint]
-
-
-BOARDS = {
-    name: Board(name, "DPUCZDX8G_ISA1_B4096", cores, "2.5", B4096_FINGERPRINTS)
-    for name, cores in (("kv260", 1), ("kr260", 1), ("zcu102", 2), ("zcu104", 2))
-}
-
-
-def get_board(name: str) -> Board:
-    board = BOARDS.get(name.lower())
-    if board is None:
-        raise ConfigError(f"unknown board {name!r}; known boards: {', '.join(sorted(BOARDS))}")
-    return board
 
 
 def fingerprint_hex(fingerprint: Optional[int]) -> str:
@@ -55,7 +22,7 @@ def fingerprint_hex(fingerprint: Optional[int]) -> str:
 
 
 def b4096_versions(fingerprint: int) -> List[str]:
-    """The Vitis AI versions that write ``fingerprint`` for DPUCZDX8G_ISA1_B4096 (every board in BOARDS)."""
+    """The Vitis AI versions that write ``fingerprint`` for DPUCZDX8G_ISA1_B4096."""
     return [v for v, fp in B4096_FINGERPRINTS.items() if fp == fingerprint]
 
 
@@ -137,7 +104,7 @@ def deployment_verdict(model: XModel, board: str = "kv260", overlay_vitis_ai: Op
     spec = get_board(board)
     overlay = overlay_vitis_ai or spec.overlay_vitis_ai
     if overlay not in spec.fingerprints:
-        raise ConfigError(f"no known {spec.dpu} fingerprint for Vitis AI {overlay!r}; "
+        raise ConfigError(f"no known {spec.dpu_label} fingerprint for Vitis AI {overlay!r}; "
                           f"known versions: {', '.join(spec.fingerprints)}")
     verdict = Verdict(board=spec.name, overlay_vitis_ai=overlay,
                       expected_fingerprint=spec.expected_fingerprint(overlay))
@@ -162,7 +129,7 @@ def deployment_verdict(model: XModel, board: str = "kv260", overlay_vitis_ai: Op
     return verdict
 
 
-def _check_fingerprints(model: XModel, spec: Board, verdict: Verdict, dpus: List[XSubgraph]) -> None:
+def _check_fingerprints(model: XModel, spec: BoardOverlay, verdict: Verdict, dpus: List[XSubgraph]) -> None:
     """One problem per distinct wrong fingerprint, naming the DPU subgraphs that carry it."""
     expected = verdict.expected_fingerprint
     groups: Dict[Optional[int], List[str]] = {}
@@ -175,7 +142,7 @@ def _check_fingerprints(model: XModel, spec: Board, verdict: Verdict, dpus: List
         which = ("DPU subgraph " if len(names) == 1 else "DPU subgraphs ") + ", ".join(names)
         made_by = spec.versions_of(fp) if fp is not None else []
         if fp == expected:
-            verdict.notes.append(f"{which}: fingerprint {fingerprint_hex(fp)} ({spec.dpu}, Vitis AI "
+            verdict.notes.append(f"{which}: fingerprint {fingerprint_hex(fp)} ({spec.dpu_label}, Vitis AI "
                                  f"{verdict.overlay_vitis_ai}) matches the {spec.name} overlay")
         elif fp is None:
             verdict.problems.append(f"{which} without a dpu_fingerprint attribute: the file is damaged or not "
@@ -191,7 +158,7 @@ def _check_fingerprints(model: XModel, spec: Board, verdict: Verdict, dpus: List
             dpu_names = sorted({s.dpu_name or "?" for s in dpus if s.dpu_fingerprint == fp})
             verdict.problems.append(
                 f"{which}: fingerprint {fingerprint_hex(fp)} (dpu_name {', '.join(dpu_names)}), which no known "
-                f"Vitis AI release writes for {spec.dpu}; the {spec.name} overlay expects "
+                f"Vitis AI release writes for {spec.dpu_label}; the {spec.name} overlay expects "
                 f"{fingerprint_hex(expected)} and VART would abort. Compile with the arch.json of {spec.name}")
     if model.compiler_version:
         verdict.notes.append(f"libs_info: compiled by xcompiler {model.compiler_version}")

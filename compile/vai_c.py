@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import List, Optional, Tuple, Union
 
 from ..runtime.errors import ConfigError, SuperPointDpuError, XModelError
-from .inspect_xmodel import B4096_FINGERPRINTS, Verdict, deployment_verdict, fingerprint_hex, get_board
+from ..overlays.boards import B4096_FINGERPRINTS, get_board
+from .inspect_xmodel import Verdict, deployment_verdict, fingerprint_hex
 from .xmodel import XModel, read_xmodel
 
 PathLike = Union[str, os.PathLike]
@@ -104,7 +105,7 @@ def arch_path(board: str, vai: str = "2.5") -> Path:
                           "reinstall superpoint-dpu")
     found, expected = arch_fingerprint(path), B4096_FINGERPRINTS[version]
     if found != expected:
-        raise ConfigError(f"arch file {path} holds fingerprint {fingerprint_hex(found)}, but {spec.dpu} compiled "
+        raise ConfigError(f"arch file {path} holds fingerprint {fingerprint_hex(found)}, but {spec.dpu_label} compiled "
                           f"by Vitis AI {version} has {fingerprint_hex(expected)}; restore the file")
     return path
 

@@ -27,7 +27,8 @@ PYNQ_BOARD_ENV = "BOARD"  # set by PYNQ images and Kria-PYNQ's /etc/profile.d/py
 DEVICE_TREE_MODEL = Path("/proc/device-tree/model")
 DEFAULT_BITSTREAM = "dpu.bit"
 
-_B4096 = {"2.5": 0x101000016010407, "3.0": 0x101000056010407, "3.5": 0x101000056010407}
+# What vai_c_xir writes for DPUCZDX8G_ISA1_B4096, per Vitis AI version (3.x adds argmax, bit 30).
+B4096_FINGERPRINTS = {"2.5": 0x101000016010407, "3.0": 0x101000056010407, "3.5": 0x101000056010407}
 _UNKNOWN = "unknown here (docs/VITIS_AI_NOTES.md does not record it)"
 
 
@@ -70,6 +71,15 @@ class BoardOverlay:
                               f"versions: {', '.join(self.fingerprints)}")
         return self.fingerprints[version]
 
+    def versions_of(self, fingerprint: int) -> List[str]:
+        """The Vitis AI versions whose compiler writes ``fingerprint`` for this board's DPU."""
+        return [v for v, fp in self.fingerprints.items() if fp == fingerprint]
+
+    @property
+    def dpu_label(self) -> str:
+        """The DPU's full name where known ("DPUCZDX8G_ISA1_B4096"), else family and size."""
+        return self.target or f"{self.dpu} {self.size}"
+
     @property
     def fingerprint_text(self) -> Dict[str, str]:
         """Version -> hex fingerprint, or a single "unknown here" entry."""
@@ -79,10 +89,10 @@ class BoardOverlay:
 
 
 BOARDS: Dict[str, BoardOverlay] = {
-    "kv260": BoardOverlay("kv260", "Kria KV260", "DPUCZDX8G", "B4096", 1, 300, 600, _B4096, ("kv260",)),
-    "kr260": BoardOverlay("kr260", "Kria KR260", "DPUCZDX8G", "B4096", 1, 300, 600, _B4096, ("kr260",)),
-    "zcu102": BoardOverlay("zcu102", "ZCU102", "DPUCZDX8G", "B4096", 2, None, None, _B4096, ("zcu102",)),
-    "zcu104": BoardOverlay("zcu104", "ZCU104", "DPUCZDX8G", "B4096", 2, None, None, _B4096, ("zcu104",)),
+    "kv260": BoardOverlay("kv260", "Kria KV260", "DPUCZDX8G", "B4096", 1, 300, 600, B4096_FINGERPRINTS, ("kv260",)),
+    "kr260": BoardOverlay("kr260", "Kria KR260", "DPUCZDX8G", "B4096", 1, 300, 600, B4096_FINGERPRINTS, ("kr260",)),
+    "zcu102": BoardOverlay("zcu102", "ZCU102", "DPUCZDX8G", "B4096", 2, None, None, B4096_FINGERPRINTS, ("zcu102",)),
+    "zcu104": BoardOverlay("zcu104", "ZCU104", "DPUCZDX8G", "B4096", 2, None, None, B4096_FINGERPRINTS, ("zcu104",)),
     "ultra96": BoardOverlay("ultra96", "Ultra96", "DPUCZDX8G", "B1600", None, None, None, {}, ("ultra96",)),
 }
 _ALIASES = {"ultra96v1": "ultra96", "ultra96v2": "ultra96"}

@@ -76,13 +76,15 @@ def test_the_manifest_states_what_the_notes_state():
                                                                           "dpu.xclbin") for b in BOARDS.values())
 
 
-def test_fingerprints_agree_with_the_compile_side():
-    for name, spec in COMPILE_BOARDS.items():
+def test_the_compile_side_uses_this_one_board_table():
+    assert COMPILE_BOARDS is BOARDS
+    for name in ("kv260", "kr260", "zcu102", "zcu104"):
         board = BOARDS[name]
-        assert dict(board.fingerprints) == B4096_FINGERPRINTS == dict(spec.fingerprints)
-        assert board.expected_fingerprint() == 0x101000016010407 == spec.expected_fingerprint()
+        assert dict(board.fingerprints) == B4096_FINGERPRINTS
+        assert board.expected_fingerprint() == 0x101000016010407
         assert board.expected_fingerprint("3.0") == board.expected_fingerprint("3.5") == 0x101000056010407
-        assert board.cores == spec.cores and board.target == spec.dpu == "DPUCZDX8G_ISA1_B4096"
+        assert board.target == board.dpu_label == "DPUCZDX8G_ISA1_B4096"
+        assert board.versions_of(0x101000056010407) == ["3.0", "3.5"]
 
 
 def test_the_b1600_fingerprint_is_unknown_rather_than_invented():

@@ -224,7 +224,7 @@ def test_summary_and_json(path, models):
 
 def test_boards():
     assert set(BOARDS) >= {"kv260", "kr260", "zcu102", "zcu104"}
-    assert all(b.expected_fingerprint() == FP_25 for b in BOARDS.values())
+    assert all(BOARDS[b].expected_fingerprint() == FP_25 for b in ("kv260", "kr260", "zcu102", "zcu104"))
     assert BOARDS["kv260"].cores == 1 and BOARDS["zcu104"].cores == 2
 
 
