@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 from ..overlays.boards import B4096_FINGERPRINTS, BOARDS, BoardOverlay, get_board
-from ..runtime.errors import ConfigError
 from .xmodel import XModel, XSubgraph, XTensor
 
 SEMI_CHANNELS, DESC_CHANNELS, CELL = 65, 256, 8
@@ -103,11 +102,8 @@ def deployment_verdict(model: XModel, board: str = "kv260", overlay_vitis_ai: Op
     by default the prebuilt DPU-PYNQ 2.5 one) and against SuperPoint's raw-head shapes."""
     spec = get_board(board)
     overlay = overlay_vitis_ai or spec.overlay_vitis_ai
-    if overlay not in spec.fingerprints:
-        raise ConfigError(f"no known {spec.dpu_label} fingerprint for Vitis AI {overlay!r}; "
-                          f"known versions: {', '.join(spec.fingerprints)}")
     verdict = Verdict(board=spec.name, overlay_vitis_ai=overlay,
-                      expected_fingerprint=spec.expected_fingerprint(overlay))
+                      expected_fingerprint=spec.expected_fingerprint(overlay))  # ConfigError when unknown
     if not model.compiled:
         verdict.problems.append(
             f"{model.path.name} is a quantised, not compiled, xmodel (its root subgraph has no USER/DPU/CPU "
