@@ -13,17 +13,19 @@ from ..runtime.io import PathLike, write_bytes_atomic
 from .sequences import Trajectory
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files only; works without a display, on the board too)."""
     matplotlib = require("matplotlib", "eval")
     matplotlib.use("Agg")
     return require("matplotlib.pyplot", "eval")
 
 
-def _save(figure, path: PathLike) -> Path:
+def save_figure(figure, path: PathLike) -> Path:
+    """Write ``figure`` as a PNG atomically, close it, and return the path."""
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=120)
     figure.clf()
-    _pyplot().close(figure)
+    pyplot().close(figure)
     return write_bytes_atomic(path, buffer.getvalue())
 
 
@@ -43,7 +45,7 @@ def _time(trajectory: Trajectory, origin: float) -> np.ndarray:
 
 def plot_trajectory(estimate: Trajectory, reference: Optional[Trajectory], path: PathLike, title: str = "") -> Path:
     """Camera path seen from above (the two axes along which the ground truth moves most) and x, y, z over time."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, (ax_path, ax_xyz) = plt.subplots(1, 2, figsize=(11, 4.5))
     base = reference if reference is not None and len(reference) else estimate
     extent = np.ptp(base.positions, axis=0)
@@ -67,12 +69,12 @@ def plot_trajectory(estimate: Trajectory, reference: Optional[Trajectory], path:
     ax_xyz.legend(loc="best", fontsize=8)
     figure.suptitle(title)
     figure.tight_layout()
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def plot_rpy(estimate: Trajectory, reference: Optional[Trajectory], path: PathLike, title: str = "") -> Path:
     """Roll, pitch and yaw over time, estimate against ground truth (as the paper's figures)."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     origin = estimate.timestamps[0]
     est = roll_pitch_yaw(estimate.poses)
@@ -86,4 +88,4 @@ def plot_rpy(estimate: Trajectory, reference: Optional[Trajectory], path: PathLi
     axes[-1].set_xlabel("time [s]")
     figure.suptitle(title)
     figure.tight_layout()
-    return _save(figure, path)
+    return save_figure(figure, path)

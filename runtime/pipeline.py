@@ -5,14 +5,15 @@ only the backend differs. Keypoints come back in the caller's pixel frame.
 """
 import time
 from dataclasses import dataclass, field, replace
-from typing import Dict, Optional, Tuple, Union
+from typing import Dict, Iterable, Iterator, Optional, Tuple, Union
 
 import numpy as np
 
 from .errors import ImageError
 from .io import PathLike
 from .postprocess import PostprocessConfig, postprocess
-from .preprocess import float_input, preprocess, quantize_input
+from .preprocess import Preprocessed, float_input, preprocess, quantize_input
+from .streaming import DEFAULT_QUEUE_SIZE, pipelined
 
 
 @dataclass
@@ -35,6 +36,16 @@ class Features:
 
     def __len__(self) -> int:
         return len(self.keypoints)
+
+
+@dataclass
+class BackendRun:
+    """One frame after the backend: the preprocessed input, the raw heads (None for a constant
+    image, where the network is not run) and the preprocess/backend times in seconds."""
+
+    pre: Preprocessed
+    outputs: Optional[Dict[str, np.ndarray]]
+    timings: Dict[str, float]
 
 
 class SuperPoint:
@@ -69,6 +80,22 @@ class SuperPoint:
 
     def detect_placements(self, image: Union[np.ndarray, PathLike], placements) -> Dict[str, Features]:
         """Features for several softmax placements from one backend run: {placement: Features}."""
+        return self.finish(self.run_backend(image), placements)
+
+    def stream(self, frames: Iterable[Union[np.ndarray, PathLike]],
+               queue_size: int = DEFAULT_QUEUE_SIZE) -> Iterator[Features]:
+        """Features of each frame, in order, with the backend of the next frame overlapping the
+        post-processing of this one (runtime/streaming.py: a worker thread, a bounded queue).
+
+        Breaking out of the loop, or an error in either stage, stops and joins the worker; the
+        error is raised here.
+        """
+        placements = (self.config.softmax,)
+        return pipelined(frames, self.run_backend, lambda run: self.finish(run, placements)[placements[0]],
+                         queue_size)
+
+    def run_backend(self, image: Union[np.ndarray, PathLike]) -> BackendRun:
+        """The first half of ``detect``: preprocess, encode and run the backend."""
         t0 = time.perf_counter()
         pre = preprocess(image)
         fixed = getattr(self.backend, "fixed_size", None)
@@ -79,29 +106,35 @@ class SuperPoint:
                 f"(superpoint-dpu export --height {pre.size[0]} --width {pre.size[1]})"
             )
         if float(pre.image.max()) == float(pre.image.min()):
-            return {p: self._no_features(pre, t0, p) for p in placements}
+            return BackendRun(pre, None, {"preprocess": time.perf_counter() - t0, "backend": 0.0})
         x = self.encode(pre.image)
         t1 = time.perf_counter()
         outputs = self.backend.run(x)
-        t2 = time.perf_counter()
+        return BackendRun(pre, outputs, {"preprocess": t1 - t0, "backend": time.perf_counter() - t1})
+
+    def finish(self, run: BackendRun, placements) -> Dict[str, Features]:
+        """The second half of ``detect``: post-process one backend run for each placement."""
+        pre = run.pre
+        if run.outputs is None:
+            return {p: self._no_features(pre, run.timings["preprocess"], p) for p in placements}
         fix_points = {role: info.fix_point for role, info in self.backend.outputs.items()}
         result = {}
         for placement in placements:
             t3 = time.perf_counter()
-            det = postprocess(outputs, fix_points, replace(self.config, softmax=placement), self.descriptors)
+            det = postprocess(run.outputs, fix_points, replace(self.config, softmax=placement), self.descriptors)
             keypoints = det.keypoints + np.array(pre.offset, np.float32)
-            timings = {"preprocess": t1 - t0, "backend": t2 - t1, **det.timings}
-            timings["total"] = t2 - t0 + time.perf_counter() - t3
+            timings = {**run.timings, **det.timings}
+            timings["total"] = run.timings["preprocess"] + run.timings["backend"] + time.perf_counter() - t3
             result[placement] = Features(keypoints, det.scores, det.descriptors, pre.source_size, timings,
                                          getattr(self.backend, "name", type(self.backend).__name__), placement,
                                          det.cells_evaluated)
         return result
 
-    def _no_features(self, pre, t0: float, placement: str) -> Features:
+    def _no_features(self, pre, elapsed: float, placement: str) -> Features:
         """A constant image has no features. The network is not run: its response there is an
         artefact of its biases (the default weights fire a periodic grid on a black frame)."""
         timings = {k: 0.0 for k in ("backend", "softmax", "nms", "descriptors")}
-        timings["preprocess"] = timings["total"] = time.perf_counter() - t0
+        timings["preprocess"] = timings["total"] = elapsed
         desc = np.zeros((0, 256), np.float32) if self.descriptors else None
         return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), desc, pre.source_size, timings,
                         getattr(self.backend, "name", type(self.backend).__name__), placement, 0.0)
