@@ -4,7 +4,7 @@ environment). The notebooks read these and call the package; they hold no logic 
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 from .data import sample_path
 
@@ -39,3 +39,22 @@ def settings() -> NotebookSettings:
         frames=Path(os.environ.get(FRAMES_ENV) or sample_path("tum_fr2_desk")),
         repeats=3 if quick else 20,
     )
+
+
+def bench_plan(choice, config: NotebookSettings) -> Dict[str, object]:
+    """Arguments of evaluation.softmax_bench.run_softmax_bench for notebook 02: on the board the compiled xmodel
+    at its own size (one xmodel is one size); elsewhere the INT8 emulation re-targeted to the paper's six sizes
+    (two small ones, one round, in quick mode)."""
+    from .softmax_bench import PAPER_SIZES
+
+    model = getattr(choice.backend, "model_path", None)
+    if choice.kind == "dpu":
+        sizes = [tuple(choice.fixed_size)]
+    elif config.quick:
+        sizes = [(60, 80), (120, 160)]
+    else:
+        sizes = [(h, w) for h, w, _ in PAPER_SIZES]
+    plan = {"frame_folders": [config.frames], "backend": choice.kind, "model": model, "sizes": sizes}
+    if config.quick:
+        plan.update(rounds=1, min_pass_s=0.1, min_frames=2, max_frames=4)
+    return plan

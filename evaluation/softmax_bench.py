@@ -42,6 +42,14 @@ from .matching import match_descriptors
 PAPER_SIZES: Tuple[Tuple[int, int, str], ...] = (
     (60, 80, "TUM"), (120, 160, "TUM"), (240, 320, "TUM"), (480, 640, "TUM"), (128, 416, "KITTI"),
     (376, 1241, "KITTI"))
+# The paper's Table II on the KV260, INT8, SuperGlue matches: (height, width) -> (PS softmax FPS, matches,
+# "DPU softmax" FPS, matches); and Table III at 416x128 in ms (docs: shared EVALUATION.md).
+PAPER_TABLE_II: Dict[Tuple[int, int], Tuple[float, float, float, float]] = {
+    (60, 80): (353.4, 13.25, 353.4, 8.17), (120, 160): (119.2, 64.44, 148.8, 28.89),
+    (240, 320): (33.8, 221.27, 41.0, 88.41), (480, 640): (8.7, 551.30, 10.6, 194.55),
+    (128, 416): (48.4, 123.41, 58.6, 82.37), (376, 1241): (5.7, 460.61, 7.0, 199.00)}
+PAPER_TABLE_III = {"ps_inference_ms": 16.86, "ps_softmax_ms": 3.80, "ps_end_to_end_ms": 20.66,
+                   "dpu_end_to_end_ms": 17.07}
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 FUNDAMENTAL_RANSAC_PX = 1.0  # epipolar distance of an inlier, pixels
 MIN_VERIFY_MATCHES = 8  # the eight-point minimum of findFundamentalMat
@@ -396,4 +404,30 @@ def format_tables(bench: SoftmaxBench) -> str:
                   "efficiency: the same against the stage times inside the streamed passes; matches: mutual "
                   "nearest neighbours between consecutive frames; verified: RANSAC fundamental-matrix inliers "
                   f"({FUNDAMENTAL_RANSAC_PX:g} px)."]
+    return "\n".join(lines)
+
+
+def format_paper_comparison(bench: SoftmaxBench) -> str:
+    """Markdown: the paper's KV260 FPS and matches per size next to this run's, and what streaming makes of the
+    paper's own stage times (Table III: the PS softmax hidden behind the DPU)."""
+    lines = ["| size (W×H) | paper PS FPS | paper DPU-softmax FPS | paper matches PS / DPU | ours ps serial / stream "
+             "FPS | ours matches ps / dpu |", "|---|---|---|---|---|---|"]
+    for s in bench.sizes:
+        paper = PAPER_TABLE_II.get((s.height, s.width))
+        ps, dpu = s.placements.get("ps"), s.placements.get("dpu")
+        ours = f"{_fps(ps.serial_fps)} / {_fps(ps.stream_fps)}" if ps else "-"
+        matches = f"{ps.matches:.1f} / {dpu.matches:.1f}" if ps and dpu else "-"
+        if paper:
+            lines.append(f"| {_size_label(s)} | {paper[0]:g} | {paper[2]:g} | {paper[1]:g} / {paper[3]:g} | "
+                         f"{ours} | {matches} |")
+        else:
+            lines.append(f"| {_size_label(s)} | - | - | - | {ours} | {matches} |")
+    t = PAPER_TABLE_III
+    serial = 1e3 / t["ps_end_to_end_ms"]
+    streamed = 1e3 / max(t["ps_inference_ms"], t["ps_softmax_ms"])
+    lines += ["", f"Paper, 416×128 (Table III): PS softmax serial {t['ps_inference_ms']} + {t['ps_softmax_ms']} ms = "
+                  f"{serial:.1f} FPS; streamed, the bound is 1 / max({t['ps_inference_ms']}, {t['ps_softmax_ms']}) ms "
+                  f"= {streamed:.1f} FPS, against {1e3 / t['dpu_end_to_end_ms']:.1f} FPS for the DPU softmax: "
+                  "PS-softmax accuracy at DPU-softmax speed. The paper's matches come from SuperGlue and MagicLeap "
+                  "weights, ours from mutual nearest neighbours and the default weights."]
     return "\n".join(lines)

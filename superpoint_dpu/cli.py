@@ -134,6 +134,31 @@ def cmd_bench_postprocess(args) -> int:
     return 0
 
 
+def cmd_bench_softmax(args) -> int:
+    from .evaluation.softmax_bench import PAPER_SIZES, format_paper_comparison, format_tables, run_softmax_bench
+    from .runtime.io import write_json_atomic, write_text_atomic
+
+    if args.backend == "int8" and args.model is None:
+        from .evaluation.demo import cached_int8_model
+
+        args.model = cached_int8_model(args.weights, 480, 640)
+        print(f"INT8 model: {args.model} (re-targeted to each size; fix points from 480x640)")
+    sizes = args.sizes or [(height, width) for height, width, _ in PAPER_SIZES]
+    bench = run_softmax_bench(args.frames, args.backend, args.model, sizes, args.placements,
+                              rounds=args.rounds, warmup=args.warmup, threads=args.threads,
+                              max_frames=args.max_frames, weights=args.weights)
+    table = format_tables(bench) + "\n\n" + format_paper_comparison(bench)
+    print(table)
+    write_json_atomic(args.json, bench.to_dict())
+    markdown = write_text_atomic(args.json.with_suffix(".md"), table + "\n")
+    print(f"wrote {args.json} and {markdown}")
+    if args.plot:
+        from .evaluation.bench_plots import plot_softmax_bench
+
+        print(f"plot in {plot_softmax_bench(bench, args.plot)}")
+    return 0
+
+
 def _size(text: str):
     try:
         height, width = (int(v) for v in text.lower().split("x"))
@@ -180,9 +205,14 @@ def _eval_size(text: str):
 
 
 def cmd_eval_hpatches(args) -> int:
-    from .evaluation.hpatches_eval import evaluate_hpatches, format_report
+    from .evaluation.hpatches_eval import DEFAULT_SIZE, evaluate_hpatches, format_report
     from .runtime.io import write_json_atomic
 
+    if args.backend == "int8" and args.model is None and args.size != "native":
+        from .evaluation.demo import cached_int8_model
+
+        args.model = cached_int8_model(args.weights, *(args.size or DEFAULT_SIZE))
+        print(f"INT8 model: {args.model} (calibrated on the bundled TUM frames)")
     placements = list(dict.fromkeys(args.softmax))
     primary = "dpu" if "dpu" in placements else placements[0]
     sp = _pipeline(argparse.Namespace(**{**vars(args), "softmax": primary}))
@@ -192,6 +222,75 @@ def cmd_eval_hpatches(args) -> int:
     if args.json:
         write_json_atomic(args.json, report.to_dict())
         print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_eval_vo(args) -> int:
+    from .evaluation.odometry import OdometryConfig, evaluate_odometry, format_report
+    from .evaluation.sequences import load_sequence
+    from .runtime.io import read_image
+
+    sequence = load_sequence(args.sequence, camera=args.camera)
+    if args.frames:
+        sequence = sequence.select(args.frames)
+    size = args.size
+    if args.backend == "int8" and args.model is None:
+        from .evaluation.demo import cached_int8_model
+
+        if size is None:
+            height, width = read_image(sequence.frames[0].image).shape[:2]
+            size = (height - height % 8, width - width % 8)
+        args.model = cached_int8_model(args.weights, *size)
+        print(f"INT8 model: {args.model}")
+    sp = _pipeline(args)
+    size = size or getattr(sp.backend, "fixed_size", None)
+    config = OdometryConfig(mode=args.mode, reprojection_px=args.reprojection_px, iterations=args.iterations)
+    out = args.out or Path("out/vo") / f"{sequence.name}-{args.backend}"
+    report = evaluate_odometry(sequence, sp, out, config, size=size, label=args.backend)
+    print(format_report(report))
+    return 0
+
+
+def _training_images(args, size):
+    from .quantize.training_data import load_training_images
+
+    return load_training_images(args.images, size[0], size[1], num_images=args.num_images, seed=args.seed,
+                                exclude=args.exclude or ())
+
+
+def _adaptation(args):
+    from .quantize.labels import AdaptationConfig
+
+    return AdaptationConfig(num_homographies=args.homographies, seed=args.seed)
+
+
+def cmd_labels(args) -> int:
+    from .quantize.labels import make_labels
+
+    data = _training_images(args, args.size)
+    index = make_labels(data.images, data.paths, args.out, _adaptation(args), weights=args.weights,
+                        device=args.device)
+    print(f"homographic-adaptation labels of {len(data)} images at {args.size[0]}x{args.size[1]} "
+          f"({args.homographies} homographies) in {index.parent}; index {index}")
+    return 0
+
+
+def cmd_qat(args) -> int:
+    from .quantize.labels import load_labels, make_labels
+    from .quantize.qat import QatConfig, format_result, train
+    from .quantize.qat_export import export_qat, format_export
+
+    config = QatConfig(bits=args.bits, steps=args.steps, batch=args.batch, size=args.size, lr=args.lr,
+                       distill=args.distill, seed=args.seed, device=args.device)
+    data = _training_images(args, args.size)
+    labels_dir = args.labels or args.out / "labels"
+    make_labels(data.images, data.paths, labels_dir, _adaptation(args), weights=args.weights, device=args.device)
+    labels = load_labels(labels_dir, data.paths, args.size)
+    result = train(data.images, labels, args.out, config, weights=args.weights, init=args.init)
+    print(format_result(result))
+    if args.export_size is not None:
+        report = export_qat(result.checkpoint, args.out / "export", *args.export_size, weights=args.weights)
+        print(format_export(report))
     return 0
 
 
@@ -219,6 +318,19 @@ def cmd_compile(args) -> int:
         print(f"compiled {result.output_path}: one DPU subgraph with the SuperPoint outputs, fingerprint "
               f"matching the {args.board} overlay (Vitis AI {args.vai}); check it with `superpoint-dpu inspect`")
     return 0
+
+
+def _training_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--images", nargs="+", required=True,
+                        help="training image folders (recursive; 'skimage' adds scikit-image's bundled images); "
+                             "never the evaluation pairs")
+    parser.add_argument("--exclude", type=Path, nargs="+", help="folders whose images must not be used")
+    parser.add_argument("--size", type=_size, default=(240, 320), help="training size HxW (default 240x320)")
+    parser.add_argument("--num-images", type=int, help="use at most N images (sampled, seeded)")
+    parser.add_argument("--homographies", type=int, default=25, help="homographies per image for the labels")
+    parser.add_argument("--weights", type=Path, help="float weights (default: the built-in)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -293,6 +405,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path)
     p.set_defaults(func=cmd_fidelity)
 
+    p = sub.add_parser("labels", help="homographic-adaptation pseudo labels of training images (float model)")
+    _training_options(p)
+    p.add_argument("--out", type=Path, required=True, help="label folder (one .npz per image, labels.json)")
+    p.set_defaults(func=cmd_labels)
+
+    p = sub.add_parser("qat", help="quantisation-aware training (Brevitas, the DPU's scheme), then export")
+    _training_options(p)
+    p.add_argument("--bits", default="8", help="8 (DPU), 4, 3 or first-middle-last such as 4-2-4 (default 8)")
+    p.add_argument("--init", type=Path, help="start from this QAT checkpoint (e.g. INT4 for INT3 and 4-2-4)")
+    p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, labels/, export/")
+    p.add_argument("--labels", type=Path, help="label folder (default OUT/labels, made if missing)")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--batch", type=int, default=2, help="image pairs per step (default 2)")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--distill", type=float, default=1.0, help="weight of the distillation to FP32 (0: off)")
+    p.add_argument("--export-size", type=_size, default=(480, 640),
+                   help="export the trained model at HxW (default 480x640)")
+    p.set_defaults(func=cmd_qat)
+
     p = sub.add_parser("inspect", help="summary of an xmodel and, for a board, the SuperPoint deployment verdict")
     p.add_argument("model", type=Path)
     p.add_argument("--board", default="kv260", help="kv260 (default), kr260, zcu102, zcu104")
@@ -327,6 +458,24 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--means-only", action="store_true", help="print only the means (the JSON has every pair)")
     e.add_argument("--json", type=Path)
     e.set_defaults(func=cmd_eval_hpatches)
+    e = ev.add_parser("vo", help="visual odometry (PnP with depth, or essential matrix) with APE/RPE against "
+                                 "the ground truth; TUM trajectory, metrics JSON, plots")
+    e.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt), rgb/ + depth/ + pose.txt (ICL-NUIM "
+                                               "snippet) or KITTI odometry folder (image_0/)")
+    _detector_options(e)
+    e.add_argument("--mode", choices=("auto", "rgbd", "mono"), default="auto",
+                   help="rgbd (PnP with depth), mono (essential matrix, Sim(3)-aligned metrics); auto: rgbd "
+                        "when every frame has depth")
+    e.add_argument("--camera", help="calibration name (default: told by the folder), e.g. tum-fr1, tum-fr2, "
+                                    "tum-fr3, icl-nuim, kitti-00-02")
+    e.add_argument("--frames", nargs="+", help="use only these frame ids, in this order (file stems; "
+                                               "TUM: the timestamps as written in rgb.txt)")
+    e.add_argument("--size", type=_size, help="HxW: fit the frames to this network input (aspect kept, centre "
+                                               "crop; default: the model's size, else native)")
+    e.add_argument("--reprojection-px", type=float, default=2.0, help="RANSAC threshold in pixels (default 2)")
+    e.add_argument("--iterations", type=int, default=1000, help="RANSAC iterations (default 1000)")
+    e.add_argument("--out", type=Path, help="output folder (default out/vo/SEQUENCE-BACKEND)")
+    e.set_defaults(func=cmd_eval_vo)
 
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)
@@ -340,6 +489,26 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rounds", type=int, default=5, help="alternating rounds (default 5)")
     b.add_argument("--json", type=Path, default=Path("out/bench_postprocess.json"))
     b.set_defaults(func=cmd_bench_postprocess)
+    b = bench.add_parser("softmax", help="softmax placement ps / ps-sparse / dpu: stage times, serial and "
+                                         "streamed FPS, matches between frames (the paper's Tables II and III)")
+    b.add_argument("--frames", type=Path, nargs="+", required=True,
+                   help="folder(s) of consecutive frames; each size runs on the folder whose aspect ratio fits "
+                        "it best (TUM frames for 4:3, KITTI for the wide sizes)")
+    b.add_argument("--backend", choices=("int8", "dpu", "onnx", "torch"), default="int8",
+                   help="int8: DPU emulation (default); dpu: the board; onnx/torch: FP32 (no placement dpu)")
+    b.add_argument("--model", type=Path, help="int8: the QDQ model, re-targeted to each size (default: the "
+                                              "cached 480x640 one); others: a path that may hold {height}, {width}")
+    b.add_argument("--weights", type=Path)
+    b.add_argument("--sizes", type=_size, nargs="+",
+                   help="HxW input sizes (default: the paper's six; cropped to multiples of 8 as run)")
+    b.add_argument("--placements", nargs="+", choices=("ps", "ps-sparse", "dpu"), default=["ps", "ps-sparse", "dpu"])
+    b.add_argument("--rounds", type=int, default=5, help="alternating serial/streamed rounds (default 5)")
+    b.add_argument("--warmup", type=int, default=1, help="untimed frames per placement first (default 1)")
+    b.add_argument("--threads", type=int, help="backend intra-op threads (default: all cores but one)")
+    b.add_argument("--max-frames", type=int, default=20, help="frames read per folder (default 20)")
+    b.add_argument("--json", type=Path, default=Path("out/bench_softmax.json"), help="also writes the .md table")
+    b.add_argument("--plot", type=Path)
+    b.set_defaults(func=cmd_bench_softmax)
     return parser
 
 

@@ -53,7 +53,11 @@ def test_notebook_runs_on_the_pc_path(path, pc_path):
         assert images_in(nb) >= 1
 
 
-def test_notebook_takes_the_dpu_on_a_fake_board(pc_path, monkeypatch, int8_model):
+BOARD_NOTEBOOKS = [p for p in NOTEBOOKS if not p.stem.startswith("04")]  # 04 is the PC / docker side
+
+
+@pytest.mark.parametrize("path", BOARD_NOTEBOOKS, ids=[p.stem for p in BOARD_NOTEBOOKS])
+def test_notebook_takes_the_dpu_on_a_fake_board(path, pc_path, monkeypatch, int8_model):
     from superpoint_dpu.runtime.emulation import EmulationBackend
 
     emu = EmulationBackend(int8_model.model)
@@ -68,7 +72,9 @@ def test_notebook_takes_the_dpu_on_a_fake_board(pc_path, monkeypatch, int8_model
     monkeypatch.setenv("SUPERPOINT_DPU_BITSTREAM", str(pc_path / "dpu.bit"))
     monkeypatch.setenv("SUPERPOINT_DPU_XMODEL", str(xmodel))
     monkeypatch.setenv("FAKE_VART_INT8_MODEL", str(int8_model.model))
-    nb = execute(ROOT / "notebooks" / "01_detect_and_match.ipynb", pc_path)
+    nb = execute(path, pc_path)
     out = first_output(nb)
     assert "DPU on the kv260" in out and "fingerprint checked" in out
-    assert "CPU subgraph 'subgraph_cpu'" in out
+    if "softmax_in_model=True" in "".join(c.source for c in nb.cells):
+        assert "CPU subgraph 'subgraph_cpu'" in out
+    assert images_in(nb) >= 1
