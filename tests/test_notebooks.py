@@ -78,3 +78,17 @@ def test_notebook_takes_the_dpu_on_a_fake_board(path, pc_path, monkeypatch, int8
     if "softmax_in_model=True" in "".join(c.source for c in nb.cells):
         assert "CPU subgraph 'subgraph_cpu'" in out
     assert images_in(nb) >= 1
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebooks_are_stored_without_outputs_or_logic(path):
+    """The diff of a notebook is its code, and its code only calls the package, prints and plots."""
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code and all(not c.outputs and c.execution_count is None for c in code)
+    for cell in code:
+        lines = cell.source.splitlines()
+        assert not any(line.lstrip().startswith(("def ", "class ", "lambda", "while ")) for line in lines), cell.source
+    first = code[0].source
+    assert "choose_backend" in first or "settings()" in first
