@@ -1,0 +1,274 @@
+"""QAT (quantize/qat.py), its export (quantize/qat_export.py) and the labels (quantize/labels.py).
+
+Real images from tests/data at tiny sizes, the real default weights; QAT itself runs a few steps only.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import BOAT, TUM
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("brevitas")
+pytest.importorskip("onnxruntime")
+
+from superpoint_dpu.quantize import qat, qat_export  # noqa: E402
+from superpoint_dpu.quantize.calibration import CalibrationError  # noqa: E402
+from superpoint_dpu.quantize.labels import (AdaptationConfig, Label, adapt, dense_heatmap, detect_points,  # noqa: E402
+                                            load_labels, make_labels)
+from superpoint_dpu.quantize.training_data import load_training_images  # noqa: E402
+from superpoint_dpu.runtime.errors import ConfigError, WeightsError  # noqa: E402
+from superpoint_dpu.runtime.fixed_point import float2fix  # noqa: E402
+
+SIZE = (48, 64)
+
+
+@pytest.fixture(scope="module")
+def float_model(weights_path):
+    from superpoint_dpu.models.deployable import deployable
+    from superpoint_dpu.models.weights import load_superpoint
+
+    net, _ = load_superpoint(weights_path)
+    return deployable(net)
+
+
+@pytest.fixture(scope="module")
+def images():
+    return load_training_images([TUM[0].parent], *SIZE, progress=False)
+
+
+@pytest.fixture(scope="module")
+def plain_labels(float_model, images):
+    """Single-view labels (the float detector's points) of the training images, for the loop tests."""
+    heat = dense_heatmap(float_model, images.images)
+    return [Label(*detect_points(h, AdaptationConfig()), h) for h in heat]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, images, plain_labels, weights_path):
+    """A 2-step INT8 QAT run (its checkpoint), then resumed to 3 steps."""
+    out = tmp_path_factory.mktemp("qat")
+    config = qat.QatConfig(steps=2, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2)
+    qat.train(images.images, plain_labels, out, config, weights=weights_path, progress=False)
+    config.steps = 3
+    result = qat.train(images.images, plain_labels, out, config, weights=weights_path, progress=False)
+    return out / "checkpoint.pt", result
+
+
+def _codes(values, fix_point):
+    return np.rint(values * 2.0 ** fix_point).astype(np.int64)
+
+
+def test_fake_quantisers_give_the_dpu_integers_on_real_tensors(float_model, images):
+    """Activation quantiser = float2fix DPU_ROUND (half up), weight/bias = STD_ROUND (half away), ties included."""
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:1])
+    x = torch.from_numpy(images.images[:1])[:, None]
+    with torch.no_grad():
+        real = torch.relu(float_model.convs["conv1a"](x))
+    fp = model.fix_points()["conv1a.act"]
+    ties = torch.floor(real * 2 ** fp) / 2 ** fp + 0.5 / 2 ** fp  # every value exactly half-way between codes
+    act = model.acts["conv1a"]
+    for values in (real, ties):
+        with torch.no_grad():
+            got = _codes(act(values).numpy(), fp)
+        assert np.array_equal(got, float2fix(values.numpy(), fp, 8, "DPU_ROUND").astype(np.int64))
+    assert np.any(ties.numpy() * 2 ** fp % 1 == 0.5)
+
+    conv = model.convs["conv3a"]
+    fps = model.fix_points()
+    w_fp, b_fp = fps["conv3a.weight"], fps["conv3a.bias"]
+    for fp_, tensor, quant in ((w_fp, conv.weight, conv.weight_quant), (b_fp, conv.bias, conv.bias_quant)):
+        w = tensor.detach()
+        tied = torch.floor(w * 2 ** fp_) / 2 ** fp_ - 0.5 / 2 ** fp_  # negative and positive ties
+        for values in (w, tied):
+            with torch.no_grad():
+                out = quant(values)
+            out = out.value if hasattr(out, "value") else out
+            assert np.array_equal(_codes(out.numpy(), fp_),
+                                  float2fix(values.numpy(), fp_, 8, "STD_ROUND").astype(np.int64))
+    tied = np.array([-2.5, -0.5, 0.5, 2.5], np.float32)
+    assert float2fix(tied, 0, 8, "STD_ROUND").tolist() == [-3, -1, 1, 3]
+    assert float2fix(tied, 0, 8, "DPU_ROUND").tolist() == [-2, 0, 1, 3]
+
+
+def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weights_path):
+    """train -> QDQ ONNX -> EmulationBackend: the int8 outputs of the Brevitas model within one step,
+    the exported weight/bias codes those of the trained fix points, every shift within the DPU limits."""
+    import onnx
+    from onnx import numpy_helper
+
+    from superpoint_dpu.quantize.ptq import check_dpu_quantization
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+    from superpoint_dpu.runtime.io import read_image
+    from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess, quantize_input
+
+    checkpoint, _ = trained
+    height, width = 96, 128
+    report = qat_export.export_qat(checkpoint, tmp_path, height, width, weights=weights_path)
+    model, _ = qat.load_qat_model(checkpoint)
+    model.eval()
+    fps = model.fix_points()
+    proto = onnx.load(report.int8_model)
+    listed = {t.name: t.fix_point for t in check_dpu_quantization(proto)}
+    assert listed["convs.conv2b.weight"] == fps["conv2b.weight"] and listed["adds.convDa.bias"] == fps["convDa.affine.bias"]
+    inits = {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer}
+    bias = model.convs["convPb"].bias.detach().numpy()
+    assert np.array_equal(inits["convs.convPb.bias_quantized"], float2fix(bias, fps["convPb.bias"], 8, "STD_ROUND"))
+    from superpoint_dpu.quantize.outliers import conv_shift_cuts
+
+    rows = qat.shift_report(model)
+    for row in rows:
+        assert 0 <= row["shift_cut"] <= 16 and min(0, row["shift_cut"] - 16) <= row["shift_bias"] <= 15
+    from_graph = conv_shift_cuts(proto)  # amd-quark's reading of the same graph
+    assert len(from_graph) == len(rows) == 22
+    assert sorted(c for _, c in from_graph) == sorted(r["shift_cut"] for r in rows)
+
+    emulation = EmulationBackend(report.int8_model)
+    assert emulation.outputs["semi"].fix_point == fps["semi"] and emulation.input.fix_point == fps["input"]
+    image = preprocess(fit_to_size(read_image(BOAT / "1.png"), height, width)[0]).image
+    got = emulation.run(quantize_input(image, emulation.input.fix_point))
+    with torch.no_grad():
+        semi, desc = model(torch.from_numpy(image)[None, None])
+    for role, tensor in (("semi", semi), ("desc", desc)):
+        expected = _codes(tensor[0].permute(1, 2, 0).numpy(), fps[role])
+        diff = np.abs(expected - got[role][0].astype(np.int64))
+        assert diff.max() <= 1 and diff.mean() < 0.01, role
+    handoff = json.loads((tmp_path / "vitis" / "fix_points.json").read_text())
+    assert handoff["parameters"]["convs.conv1a.weight"] == fps["conv1a.weight"]
+    state = torch.load(str(tmp_path / "vitis" / "deployable_qat.pth"), weights_only=True)
+    w = state["convs.conv4a.weight"].numpy() * 2.0 ** fps["conv4a.weight"]
+    assert np.array_equal(w, np.rint(w))  # on the trained int8 grid
+
+
+def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, plain_labels):
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
+    config = qat.QatConfig(size=SIZE, lr=1e-3, fix_point_lr=0.0)
+    batch = qat.make_batch(images.images, plain_labels, [0, 1], np.random.default_rng(0),
+                           AdaptationConfig(**config.warp))
+    optimizer = qat._optimizer(model, config)
+    losses = []
+    for _ in range(6):
+        terms = qat.qat_losses(model, float_model, batch, config, torch.device("cpu"))
+        optimizer.zero_grad()
+        terms["total"].backward()
+        optimizer.step()
+        model.enforce_dpu_limits()
+        losses.append(float(terms["total"].detach()))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_training_is_resumable_and_checkpointed(trained):
+    checkpoint, result = trained
+    payload = qat.read_checkpoint(checkpoint)
+    assert payload["step"] == 3 and len(payload["state"]["history"]) == 3
+    assert len(result.losses) == 3 and all(np.isfinite(r["total"]) for r in result.losses)
+
+
+def test_shift_limits_are_enforced(float_model, images):
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:1])
+    model.set_fix_point("conv2a.weight", 30)  # shift_cut far above 16
+    model.set_fix_point("conv3a.bias", -20)  # shift_bias far above 15
+    moved = model.enforce_dpu_limits()
+    assert any("conv2a.weight" in m for m in moved) and any("conv3a.bias" in m for m in moved)
+    rows = {r["conv"]: r for r in qat.shift_report(model)}
+    assert rows["conv2a"]["shift_cut"] == 16 and rows["conv3a"]["shift_bias"] == 15
+
+
+def test_low_bit_variant_exports_qdq_and_qonnx(float_model, images, tmp_path, weights_path):
+    """4-2-4: the bit widths land where the paper puts them; QDQ (with clips) matches the model; QONNX written."""
+    pytest.importorskip("onnxoptimizer")
+    import onnx
+
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+    from superpoint_dpu.runtime.preprocess import quantize_input
+
+    spec = qat.parse_bits("4-2-4")
+    assert spec.bits["conv1a"] == 4 and spec.bits["convPb"] == spec.bits["convDb"] == 4
+    assert spec.bits["conv3b"] == 2 and not spec.dpu
+    model = qat.qat_from_float(float_model, spec, images.images[:1])
+    checkpoint = qat.save_checkpoint(tmp_path / "c.pt", model)
+    report = qat_export.export_qat(checkpoint, tmp_path, *SIZE, weights=weights_path)
+    graph = onnx.load(report.qonnx_model).graph
+    values = {i.name: onnx.numpy_helper.to_array(i) for i in graph.initializer}
+    values.update({n.output[0]: onnx.numpy_helper.to_array(n.attribute[0].t) for n in graph.node
+                   if n.op_type == "Constant"})
+    bits = [int(values[n.input[3]]) for n in graph.node if n.op_type == "Quant"]
+    assert len(bits) >= 60 and set(bits) == {2, 4, 8}
+    emulation = EmulationBackend(report.int8_model)
+    image = images.images[0]
+    got = emulation.run(quantize_input(image, 7))
+    with torch.no_grad():
+        semi, _ = model.eval()(torch.from_numpy(image)[None, None])
+    expected = _codes(semi[0].permute(1, 2, 0).numpy(), model.fix_points()["semi"])
+    assert expected.min() >= -8 and expected.max() <= 7
+    assert np.abs(expected - got["semi"][0]).max() <= 1
+
+
+def test_labels_are_consistent_under_a_known_warp(float_model, tmp_path):
+    import cv2
+
+    from superpoint_dpu.evaluation.homography import warp_points
+    from superpoint_dpu.runtime.io import read_image
+    from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess
+
+    height, width = 120, 160
+    image = preprocess(fit_to_size(read_image(BOAT / "1.png"), height, width)[0]).image
+    h = np.array([[0.95, 0.08, 6.0], [-0.06, 0.97, 4.0], [0.0, 0.0, 1.0]])
+    warped = cv2.warpPerspective(image, h, (width, height), flags=cv2.INTER_LINEAR)
+    config = AdaptationConfig(num_homographies=6)
+    a = adapt(float_model, image, config, np.random.default_rng(0))
+    b = adapt(float_model, warped, config, np.random.default_rng(1))
+    moved = warp_points(a.keypoints, h)
+    inside = (moved[:, 0] >= 8) & (moved[:, 0] < width - 8) & (moved[:, 1] >= 8) & (moved[:, 1] < height - 8)
+    assert inside.sum() >= 10
+    d = np.sqrt(((moved[inside][:, None] - b.keypoints[None]) ** 2).sum(-1)).min(1)
+    assert np.mean(d <= 3) >= 0.5, np.mean(d <= 3)
+    assert a.heatmap.shape == (height, width) and float(a.heatmap.max()) <= 1.0
+
+    paths = [str(BOAT / "1.png")]
+    index = make_labels(image[None], paths, tmp_path / "labels", config, device="cpu", progress=False)
+    first = (tmp_path / "labels").glob("*.npz").__next__().stat().st_mtime_ns
+    make_labels(image[None], paths, tmp_path / "labels", config, device="cpu", progress=False)
+    assert next((tmp_path / "labels").glob("*.npz")).stat().st_mtime_ns == first  # cached
+    assert len(load_labels(index.parent, paths, (height, width))) == 1
+    with pytest.raises(ConfigError, match="240x320"):
+        load_labels(index.parent, paths, (240, 320))
+
+
+def test_bad_inputs_raise_clear_errors(tmp_path, weights_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CalibrationError, match="no image files"):
+        load_training_images([tmp_path / "empty"], *SIZE, progress=False)
+    with pytest.raises(CalibrationError, match="no training image folders"):
+        load_training_images([], *SIZE)
+    for text in ("9", "8-4", "four", "4-2-1", ""):
+        with pytest.raises(ConfigError, match="does not parse"):
+            qat.parse_bits(text)
+    with pytest.raises(ConfigError):
+        qat.QatConfig(bits="4-x-4")
+    with pytest.raises(WeightsError, match="not a superpoint-dpu QAT checkpoint"):
+        qat.read_checkpoint(weights_path)  # the float weights of the network: another kind of file
+    torch.save({"kind": qat.CHECKPOINT_KIND, "shapes": {"fc": [10, 5, 1]}}, str(tmp_path / "other.pt"))
+    with pytest.raises(WeightsError, match="another model"):
+        qat.read_checkpoint(tmp_path / "other.pt")
+    from superpoint_dpu.cli import main
+
+    assert main(["qat", "--images", str(tmp_path / "empty"), "--out", str(tmp_path / "run"), "--steps", "1"]) == 2
+    assert main(["qat", "--images", str(tmp_path), "--bits", "5-5", "--out", str(tmp_path / "run")]) == 2
+
+
+def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
+    """`labels` and `qat` end to end at a tiny size: labels reused, checkpoint, QDQ model the emulation loads."""
+    from superpoint_dpu.cli import main
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+
+    common = ["--images", str(TUM[0].parent), "--size", "48x64", "--homographies", "2",
+              "--weights", str(weights_path)]
+    assert main(["labels", *common, "--out", str(tmp_path / "labels")]) == 0
+    assert len(list((tmp_path / "labels").glob("*.npz"))) == len(TUM)
+    assert main(["qat", *common, "--labels", str(tmp_path / "labels"), "--out", str(tmp_path / "run"),
+                 "--steps", "1", "--batch", "1", "--export-size", "48x64"]) == 0
+    model = tmp_path / "run" / "export" / "superpoint_qat_int8_48x64.onnx"
+    assert EmulationBackend(model).outputs["desc"].shape == (1, 6, 8, 256)
+    assert (tmp_path / "run" / "export" / "superpoint_qat_int8_48x64_fp32.onnx").is_file()
