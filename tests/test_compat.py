@@ -17,10 +17,18 @@ def test_docker_side_code_parses_on_python_3_7():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+BOARD_SIDE = ("runtime", "compile", "overlays", "evaluation")
+HEAVY = ("torch", "onnx", "onnxruntime", "matplotlib", "evo", "brevitas", "onnxruntime.quantization")
+
+
 def test_board_side_modules_import_nothing_heavy():
-    code = ("import sys; import superpoint_dpu.runtime.pipeline, superpoint_dpu.runtime.backends, "
-            "superpoint_dpu.evaluation.matching, superpoint_dpu.evaluation.drawing; "
-            "heavy = [m for m in ('torch', 'onnx', 'onnxruntime', 'matplotlib') if m in sys.modules]; "
+    """Every module the board may load imports numpy/OpenCV/protobuf only; the rest is imported where used."""
+    modules = [f"superpoint_dpu.{folder}.{path.stem}" for folder in BOARD_SIDE
+               for path in sorted((ROOT / folder).glob("*.py")) if path.stem != "__init__"]
+    code = ("import importlib, sys\n"
+            f"for name in {modules!r}:\n"
+            "    importlib.import_module(name)\n"
+            f"heavy = [m for m in {HEAVY!r} if m in sys.modules]\n"
             "print(heavy); sys.exit(1 if heavy else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert len(modules) > 30 and proc.returncode == 0, proc.stdout + proc.stderr
