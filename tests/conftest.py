@@ -56,3 +56,17 @@ def int8_model(tmp_path_factory, weights_path):
 def quantized(array: np.ndarray, fix_point: int) -> np.ndarray:
     """int8 version of a float tensor on the 2^-fix_point grid (half up, saturated)."""
     return np.clip(np.floor(array * 2.0 ** fix_point + 0.5), -128, 127).astype(np.int8)
+
+
+def heavy_imports(modules, heavy) -> list:
+    """Which of ``heavy`` a fresh interpreter has loaded after importing ``modules`` (names, in order)."""
+    import subprocess
+    import sys
+
+    code = ("import importlib, sys\n"
+            f"for name in {list(modules)!r}:\n"
+            "    importlib.import_module(name)\n"
+            f"print(','.join(m for m in {list(heavy)!r} if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return [m for m in proc.stdout.strip().split(",") if m]

@@ -25,10 +25,6 @@ def test_board_side_modules_import_nothing_heavy():
     """Every module the board may load imports numpy/OpenCV/protobuf only; the rest is imported where used."""
     modules = [f"superpoint_dpu.{folder}.{path.stem}" for folder in BOARD_SIDE
                for path in sorted((ROOT / folder).glob("*.py")) if path.stem != "__init__"]
-    code = ("import importlib, sys\n"
-            f"for name in {modules!r}:\n"
-            "    importlib.import_module(name)\n"
-            f"heavy = [m for m in {HEAVY!r} if m in sys.modules]\n"
-            "print(heavy); sys.exit(1 if heavy else 0)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert len(modules) > 30 and proc.returncode == 0, proc.stdout + proc.stderr
+    from conftest import heavy_imports
+
+    assert len(modules) > 30 and heavy_imports(modules, HEAVY) == []

@@ -301,10 +301,7 @@ def test_a_superpoint_shaped_result_is_accepted(fake, tmp_path, board, vai, fing
 
 
 def test_the_module_imports_nothing_heavy():
-    import subprocess
+    from conftest import heavy_imports
 
-    code = ("import sys; import superpoint_dpu.compile.vai_c; "
-            "heavy = [m for m in ('cv2', 'torch', 'onnx', 'onnxruntime', 'pynq', 'pynq_dpu') if m in sys.modules]; "
-            "print(heavy); sys.exit(1 if heavy else 0)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert heavy_imports(["superpoint_dpu.compile.vai_c"],
+                         ("cv2", "torch", "onnx", "onnxruntime", "pynq", "pynq_dpu")) == []

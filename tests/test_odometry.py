@@ -437,12 +437,7 @@ def test_cli_eval_vo_reports_bad_folders(tmp_path, capsys):
 
 
 def test_odometry_modules_import_nothing_heavy():
-    import subprocess
-    import sys
+    from conftest import heavy_imports
 
-    code = ("import sys; import superpoint_dpu.evaluation.odometry, superpoint_dpu.evaluation.sequences, "
-            "superpoint_dpu.evaluation.plots, superpoint_dpu.evaluation.trajectory_metrics; "
-            "heavy = [m for m in ('torch', 'onnxruntime', 'matplotlib', 'evo') if m in sys.modules]; "
-            "print(heavy); sys.exit(1 if heavy else 0)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    modules = ["superpoint_dpu.evaluation." + m for m in ("odometry", "sequences", "plots", "trajectory_metrics")]
+    assert heavy_imports(modules, ("torch", "onnxruntime", "matplotlib", "evo")) == []

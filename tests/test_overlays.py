@@ -227,9 +227,7 @@ def test_without_pynq_dpu_the_error_names_the_board_extra(clean_env):
 
 
 def test_the_board_modules_import_only_the_standard_library():
-    code = ("import sys; import superpoint_dpu.overlays.boards; "
-            "heavy = [m for m in ('numpy', 'cv2', 'google.protobuf', 'torch', 'pynq', 'pynq_dpu') "
-            "if m in sys.modules]; "
-            "print(heavy); sys.exit(1 if heavy else 0)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    from conftest import heavy_imports
+
+    assert heavy_imports(["superpoint_dpu.overlays.boards"],
+                         ("numpy", "cv2", "google.protobuf", "torch", "pynq", "pynq_dpu")) == []

@@ -470,8 +470,7 @@ def test_hypothesis_structural_edits(data):
 
 
 def test_reader_imports_nothing_heavy():
-    code = ("import sys; import superpoint_dpu.compile.xmodel, superpoint_dpu.compile.inspect_xmodel; "
-            "heavy = [m for m in ('cv2', 'torch', 'onnx', 'onnxruntime', 'tqdm', 'matplotlib') if m in sys.modules]; "
-            "print(heavy); sys.exit(1 if heavy else 0)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    from conftest import heavy_imports
+
+    assert heavy_imports(["superpoint_dpu.compile.xmodel", "superpoint_dpu.compile.inspect_xmodel"],
+                         ("cv2", "torch", "onnx", "onnxruntime", "tqdm", "matplotlib")) == []
