@@ -32,7 +32,8 @@ def plot_softmax_bench(bench: SoftmaxBench, path: PathLike) -> Path:
     fps_ax.set_xscale("log")
     fps_ax.set_yscale("log")
     fps_ax.set_ylabel("frames per second")
-    fps_ax.set_title(f"throughput, backend {bench.backend} ({bench.threads} thread(s))")
+    paced = f", replayed at pace {bench.pace}" if bench.pace else ""
+    fps_ax.set_title(f"throughput, backend {bench.backend} ({bench.threads} thread(s)){paced}")
     fps_ax.set_xticks(pixels)
     fps_ax.set_xticklabels(labels, rotation=30)
     fps_ax.minorticks_off()

@@ -18,6 +18,14 @@ medians over the rounds of the per-round values, robust to the spikes of a share
 round takes the next window of frames, so that the matches cover more consecutive pairs.
 The stage times are also taken inside the streamed passes, so that the overlap's own efficiency,
 stream_fps * max(in-stream stage times), is reported apart from the load's drift.
+
+Streaming can gain at most t_post / (t_stage1 + t_post) over serial. On the emulation backend that is
+0.3-5 % (the emulation is 100-1000x slower than the DPU), less than the pass-to-pass timing noise of a
+shared machine, so the report gives, next to each stream / serial ratio, its range over the rounds,
+that ceiling, and the serial passes' own spread. ``pace`` (``--pace paper`` or milliseconds) replaces
+the backend's time by a fixed stage time (``evaluation/paced_backend.py``: the emulation's outputs
+replayed, the call held as a DPU job holds it), which restores the board's ratio of stage times
+while the pipeline, the post-processing and the streaming stay the real ones.
 """
 import math
 import os
@@ -37,6 +45,7 @@ from ..runtime.pipeline import Features, SuperPoint
 from ..runtime.postprocess import PLACEMENTS
 from ..runtime.preprocess import crop_window, fit_to_size
 from .matching import match_descriptors
+from .paced_backend import PacedBackend, paced_stage_s
 
 # The paper's sizes as (height, width), with the dataset they come from.
 PAPER_SIZES: Tuple[Tuple[int, int, str], ...] = (
@@ -83,6 +92,7 @@ class PlacementResult:
     stream_efficiency: float
     stream_ratio_rounds: List[float]
     stream_speedup_rounds: List[float]
+    serial_fps_rounds: List[float]
     serial_pass_fps: float
     stream_pass_fps: float
     keypoints: float
@@ -91,6 +101,19 @@ class PlacementResult:
     cells_evaluated: float
     stream_identical: bool
     frames_timed: int
+    paced_late: int
+
+    @property
+    def stream_gain_ceiling(self) -> float:
+        """The most streaming can gain over serial at these stage times: t_post / (t_stage1 + t_post)."""
+        stage1 = self.preprocess_ms + self.backend_ms
+        return self.post_ms / (stage1 + self.post_ms) if stage1 + self.post_ms > 0 else 0.0
+
+    @property
+    def serial_spread(self) -> float:
+        """The serial throughput's relative spread over the rounds, (max - min) / median: the timing noise."""
+        rounds = self.serial_fps_rounds
+        return (max(rounds) - min(rounds)) / statistics.median(rounds) if len(rounds) > 1 else 0.0
 
 
 @dataclass
@@ -106,6 +129,7 @@ class SizeResult:
     num_frames: int
     frames_per_pass: int
     placements: Dict[str, PlacementResult] = field(default_factory=dict)
+    paced_ms: Optional[float] = None
 
 
 @dataclass
@@ -117,6 +141,7 @@ class SoftmaxBench:
     warmup: int
     cpu_count: int
     sizes: List[SizeResult]
+    pace: str = ""
 
     def to_dict(self) -> Dict:
         return asdict(self)
@@ -193,6 +218,7 @@ class _Samples:
     stream_passes: List[float] = field(default_factory=list)
     features: Dict[int, Features] = field(default_factory=dict)
     identical: bool = True
+    paced_late: int = 0
 
 
 def _stage_times(feats: Features) -> Dict[str, float]:
@@ -251,11 +277,12 @@ def _summarise(placement: str, in_backend: bool, samples: _Samples) -> Placement
         stream_efficiency=per_round["stream_efficiency"],
         stream_ratio_rounds=[r["stream_ratio"] for r in samples.rounds],
         stream_speedup_rounds=[r["stream_speedup"] for r in samples.rounds],
+        serial_fps_rounds=[r["serial_fps"] for r in samples.rounds],
         serial_pass_fps=statistics.median(samples.serial_passes),
         stream_pass_fps=statistics.median(samples.stream_passes),
         keypoints=float(np.mean([len(f) for f in feats])), matches=matches, verified_matches=verified,
         cells_evaluated=float(np.mean([f.cells_evaluated for f in feats])), stream_identical=samples.identical,
-        frames_timed=len(samples.serial))
+        frames_timed=len(samples.serial), paced_late=samples.paced_late)
 
 
 def bench_size(make_pipeline: Callable[[str], SuperPoint], frames: List[np.ndarray], placements: Sequence[str],
@@ -266,11 +293,16 @@ def bench_size(make_pipeline: Callable[[str], SuperPoint], frames: List[np.ndarr
     ``make_pipeline(placement)`` gives the SuperPoint to time. A pass covers the frames in order
     (cycling if a pass is longer), at least ``min_frames`` of them and at least ``min_pass_s``
     seconds judged from the warm-up; every round runs a serial and a streamed pass per placement
-    on the next window of frames.
+    on the next window of frames. A paced backend (``evaluation/paced_backend.py``) first runs every
+    frame once, so that the timed passes only replay.
     """
     pipelines = {p: make_pipeline(p) for p in placements}
     per_frame = 0.0
     for sp in pipelines.values():
+        if isinstance(sp.backend, PacedBackend):
+            for frame in frames:
+                sp.detect(frame)
+            sp.backend.misses = sp.backend.late = 0
         for k in range(max(1, warmup)):
             t0 = time.perf_counter()
             sp.detect(frames[k % len(frames)])
@@ -296,11 +328,21 @@ def bench_size(make_pipeline: Callable[[str], SuperPoint], frames: List[np.ndarr
                              "stream_efficiency": max(stream["stage1"], stream["post"]) / stream["stream"]})
             if progress is not None:
                 progress.update(1)
+    for placement, sp in pipelines.items():
+        if isinstance(sp.backend, PacedBackend):
+            samples[placement].paced_late = sp.backend.misses + sp.backend.late
     return length, {p: _summarise(p, "prob" in pipelines[p].backend.outputs, samples[p]) for p in placements}
 
 
 def bench_backend(name: str, model: Optional[PathLike], size: Tuple[int, int], placement: str,
-                  threads: Optional[int], weights: Optional[PathLike] = None):
+                  threads: Optional[int], weights: Optional[PathLike] = None, pace_s: Optional[float] = None):
+    """``_bench_backend``, wrapped in a PacedBackend holding each call ``pace_s`` seconds if given."""
+    backend = _bench_backend(name, model, size, placement, threads, weights)
+    return backend if pace_s is None else PacedBackend(backend, pace_s)
+
+
+def _bench_backend(name: str, model: Optional[PathLike], size: Tuple[int, int], placement: str,
+                   threads: Optional[int], weights: Optional[PathLike] = None):
     """The backend for one (size, placement): the INT8 emulation of ``model`` re-targeted to the size,
     an FP32 ONNX model, or any backend ``make_backend`` knows (the DPU on the board), where a model
     path may hold ``{height}`` and ``{width}`` to name one model per size."""
@@ -324,8 +366,11 @@ def run_softmax_bench(frame_folders: Sequence[PathLike], backend: str = "int8", 
                       sizes: Sequence[Tuple[int, int]] = tuple((h, w) for h, w, _ in PAPER_SIZES),
                       placements: Sequence[str] = PLACEMENTS, rounds: int = 5, warmup: int = 1,
                       threads: Optional[int] = None, max_frames: Optional[int] = 20, min_pass_s: float = 2.0,
-                      min_frames: int = 3, weights: Optional[PathLike] = None, progress: bool = True) -> SoftmaxBench:
-    """The whole benchmark: every size on the frame folder that fits it, every placement."""
+                      min_frames: int = 3, weights: Optional[PathLike] = None, progress: bool = True,
+                      pace: Optional[str] = None) -> SoftmaxBench:
+    """The whole benchmark: every size on the frame folder that fits it, every placement; with ``pace``
+    ("paper" or milliseconds) the backend's outputs are replayed at that stage time (see the module
+    docstring)."""
     unknown = [p for p in placements if p not in PLACEMENTS]
     if unknown or not placements:
         raise ConfigError(f"placements must be among {PLACEMENTS}, got {list(placements)}")
@@ -338,6 +383,7 @@ def run_softmax_bench(frame_folders: Sequence[PathLike], backend: str = "int8", 
     if not folders:
         raise ConfigError("give at least one folder of consecutive frames (--frames DIR)")
     threads = bench_threads() if threads is None else threads
+    paces = {(h, w): None if pace is None else paced_stage_s(pace, h, w, PAPER_TABLE_II) for h, w in sizes}
     datasets = {(h, w): d for h, w, d in PAPER_SIZES}
     results = []
     cv_threads = cv2.getNumThreads()
@@ -352,17 +398,18 @@ def run_softmax_bench(frame_folders: Sequence[PathLike], backend: str = "int8", 
             bar.set_postfix_str(f"{width}x{height}")
 
             def make(placement: str) -> SuperPoint:
-                return SuperPoint(bench_backend(backend, model, (run_h, run_w), placement, threads, weights),
-                                  softmax=placement)
+                return SuperPoint(bench_backend(backend, model, (run_h, run_w), placement, threads, weights,
+                                                paces[height, width]), softmax=placement)
 
             length, by_placement = bench_size(make, frames, placements, rounds, warmup, min_pass_s, min_frames, bar)
+            pace_ms = None if paces[height, width] is None else 1e3 * paces[height, width]
             results.append(SizeResult(height, width, run_h, run_w, datasets.get((height, width), folder.name),
-                                      str(folder), len(frames), length, by_placement))
+                                      str(folder), len(frames), length, by_placement, pace_ms))
     finally:
         cv2.setNumThreads(cv_threads)
         bar.close()
     return SoftmaxBench(backend, "" if model is None else str(model), threads, rounds, warmup,
-                        os.cpu_count() or 1, results)
+                        os.cpu_count() or 1, results, "" if pace is None else str(pace))
 
 
 def _fps(value: float) -> str:
@@ -379,8 +426,10 @@ def format_tables(bench: SoftmaxBench) -> str:
     placements = list(bench.sizes[0].placements) if bench.sizes else []
     head = "| size (W×H) | dataset | " + " | ".join(
         f"{p} FPS serial | {p} FPS stream | {p} matches | {p} verified" for p in placements) + " |"
+    paced = f", outputs replayed at a paced stage time ({'the paper' if bench.pace == 'paper' else bench.pace + ' ms'})" \
+        if bench.pace else ""
     lines = [f"Softmax placement, backend {bench.backend} ({bench.threads} intra-op thread(s), "
-             f"{bench.cpu_count} CPUs), median of {bench.rounds} rounds after warm-up", "", head,
+             f"{bench.cpu_count} CPUs){paced}, median of {bench.rounds} rounds after warm-up", "", head,
              "|" + "---|" * (2 + 4 * len(placements))]
     for s in bench.sizes:
         cells = []
@@ -389,22 +438,53 @@ def format_tables(bench: SoftmaxBench) -> str:
             cells += [_fps(r.serial_fps), _fps(r.stream_fps), f"{r.matches:.1f}", f"{r.verified_matches:.1f}"]
         lines.append(f"| {_size_label(s)} | {s.dataset} | " + " | ".join(cells) + " |")
     lines += ["", "| size (W×H) | placement | inference ms | softmax ms | rest ms | end-to-end ms | serial FPS | "
-                  "stream FPS | bound FPS | stream / bound | stream / serial | overlap efficiency | cells evaluated |",
-              "|" + "---|" * 13]
+                  "stream FPS | bound FPS | stream / bound | stream / serial (rounds) | gain ceiling | serial spread | "
+                  "overlap efficiency | cells evaluated |",
+              "|" + "---|" * 15]
     for s in bench.sizes:
         for p in placements:
             r = s.placements[p]
             where = " (in model)" if r.softmax_in_backend else ""
+            if s.paced_ms is not None:
+                where += f", paced {s.paced_ms:.2f} ms" + (f", {r.paced_late} late" if r.paced_late else "")
+            rounds = r.stream_speedup_rounds
             lines.append(f"| {_size_label(s)} | {p}{where} | {r.preprocess_ms + r.backend_ms:.2f} | "
                          f"{r.softmax_ms:.2f} | {r.rest_ms:.2f} | {r.end_to_end_ms:.2f} | {_fps(r.serial_fps)} | "
-                         f"{_fps(r.stream_fps)} | {_fps(r.bound_fps)} | {r.stream_ratio:.3f} | {r.stream_speedup:.3f} | "
-                         f"{r.stream_efficiency:.3f} | {100 * r.cells_evaluated:.1f} % |")
+                         f"{_fps(r.stream_fps)} | {_fps(r.bound_fps)} | {r.stream_ratio:.3f} | {r.stream_speedup:.3f} "
+                         f"({min(rounds):.3f}–{max(rounds):.3f}) | {100 * r.stream_gain_ceiling:.1f} % | "
+                         f"{100 * r.serial_spread:.1f} % | {r.stream_efficiency:.3f} | {100 * r.cells_evaluated:.1f} % |")
     lines += ["", "inference = preprocessing + backend (for placement dpu it includes the model's softmax); "
                   "bound = 1 / max(inference, post-processing), stage times of the serial passes; overlap "
                   "efficiency: the same against the stage times inside the streamed passes; matches: mutual "
                   "nearest neighbours between consecutive frames; verified: RANSAC fundamental-matrix inliers "
-                  f"({FUNDAMENTAL_RANSAC_PX:g} px)."]
+                  f"({FUNDAMENTAL_RANSAC_PX:g} px); stream / serial: median of the rounds (their range); gain "
+                  "ceiling: the most streaming can gain over serial, post / (inference + post); serial spread: "
+                  "(max - min) / median of the serial rounds, the timing noise between passes.", "",
+              format_stream_summary(bench)]
     return "\n".join(lines)
+
+
+def format_stream_summary(bench: SoftmaxBench) -> str:
+    """One paragraph: streaming against the bound and against serial over all cells, and whether the
+    cells where streaming measured below serial lie within the timing noise."""
+    rows = [r for s in bench.sizes for r in s.placements.values()]
+    if not rows:
+        return ""
+    ratios = [r.stream_ratio for r in rows]
+    speedups = [x for r in rows for x in r.stream_speedup_rounds]
+    below = [r for r in rows if r.stream_speedup < 1.0]
+    beyond_noise = [r for r in below if 1.0 - r.stream_speedup > r.serial_spread]
+    text = (f"Streaming over {len(rows)} cells: stream / bound {min(ratios):.3f}–{max(ratios):.3f}; stream / "
+            f"serial median {statistics.median(r.stream_speedup for r in rows):.3f}, {len(rows) - len(below)} of "
+            f"{len(rows)} cells at or above 1, {sum(x >= 1.0 for x in speedups)} of {len(speedups)} rounds; gain "
+            f"ceiling {100 * min(r.stream_gain_ceiling for r in rows):.1f}–"
+            f"{100 * max(r.stream_gain_ceiling for r in rows):.1f} %, serial spread "
+            f"{100 * min(r.serial_spread for r in rows):.1f}–{100 * max(r.serial_spread for r in rows):.1f} %.")
+    if below:
+        text += (f" Of the {len(below)} cells below 1, {len(beyond_noise)} fall short by more than their serial "
+                 f"spread" + (": " + ", ".join(f"{r.placement} {r.stream_speedup:.3f}" for r in beyond_noise)
+                              if beyond_noise else "; the others are within the timing noise") + ".")
+    return text
 
 
 def format_paper_comparison(bench: SoftmaxBench) -> str:

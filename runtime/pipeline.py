@@ -48,6 +48,16 @@ class BackendRun:
     timings: Dict[str, float]
 
 
+@dataclass
+class Prepared:
+    """One frame ready for the backend: the preprocessed image, the encoded backend input (None for a
+    constant image, where the network is not run) and the preprocessing time in seconds."""
+
+    pre: Preprocessed
+    x: Optional[np.ndarray]
+    preprocess_s: float
+
+
 class SuperPoint:
     """Detect SuperPoint keypoints and descriptors with any backend.
 
@@ -87,15 +97,21 @@ class SuperPoint:
         """Features of each frame, in order, with the backend of the next frame overlapping the
         post-processing of this one (runtime/streaming.py: a worker thread, a bounded queue).
 
-        Breaking out of the loop, or an error in either stage, stops and joins the worker; the
-        error is raised here.
+        The worker preprocesses frame n+1 before it hands over frame n, so that the
+        post-processing of frame n runs while the worker waits on the backend, not against the
+        worker's own Python work for the GIL. Breaking out of the loop, or an error in either
+        stage, stops and joins the worker; the error is raised here.
         """
         placements = (self.config.softmax,)
-        return pipelined(frames, self.run_backend, lambda run: self.finish(run, placements)[placements[0]],
-                         queue_size)
+        return pipelined(frames, self.execute, lambda run: self.finish(run, placements)[placements[0]],
+                         queue_size, prepare=self.prepare)
 
     def run_backend(self, image: Union[np.ndarray, PathLike]) -> BackendRun:
         """The first half of ``detect``: preprocess, encode and run the backend."""
+        return self.execute(self.prepare(image))
+
+    def prepare(self, image: Union[np.ndarray, PathLike]) -> Prepared:
+        """Preprocess and encode one image for the backend (``execute``)."""
         t0 = time.perf_counter()
         pre = preprocess(image)
         fixed = getattr(self.backend, "fixed_size", None)
@@ -105,12 +121,17 @@ class SuperPoint:
                 f"after cropping to multiples of 8; resize the image or use a model of this size "
                 f"(superpoint-dpu export --height {pre.size[0]} --width {pre.size[1]})"
             )
-        if float(pre.image.max()) == float(pre.image.min()):
-            return BackendRun(pre, None, {"preprocess": time.perf_counter() - t0, "backend": 0.0})
-        x = self.encode(pre.image)
+        x = None if float(pre.image.max()) == float(pre.image.min()) else self.encode(pre.image)
+        return Prepared(pre, x, time.perf_counter() - t0)
+
+    def execute(self, prepared: Prepared) -> BackendRun:
+        """Run the backend on a ``prepare``d frame: the raw heads and the stage times."""
+        if prepared.x is None:
+            return BackendRun(prepared.pre, None, {"preprocess": prepared.preprocess_s, "backend": 0.0})
         t1 = time.perf_counter()
-        outputs = self.backend.run(x)
-        return BackendRun(pre, outputs, {"preprocess": t1 - t0, "backend": time.perf_counter() - t1})
+        outputs = self.backend.run(prepared.x)
+        return BackendRun(prepared.pre, outputs, {"preprocess": prepared.preprocess_s,
+                                                  "backend": time.perf_counter() - t1})
 
     def finish(self, run: BackendRun, placements) -> Dict[str, Features]:
         """The second half of ``detect``: post-process one backend run for each placement."""

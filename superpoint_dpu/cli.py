@@ -146,7 +146,7 @@ def cmd_bench_softmax(args) -> int:
     sizes = args.sizes or [(height, width) for height, width, _ in PAPER_SIZES]
     bench = run_softmax_bench(args.frames, args.backend, args.model, sizes, args.placements,
                               rounds=args.rounds, warmup=args.warmup, threads=args.threads,
-                              max_frames=args.max_frames, weights=args.weights)
+                              max_frames=args.max_frames, weights=args.weights, pace=args.pace)
     table = format_tables(bench) + "\n\n" + format_paper_comparison(bench)
     print(table)
     write_json_atomic(args.json, bench.to_dict())
@@ -506,6 +506,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--warmup", type=int, default=1, help="untimed frames per placement first (default 1)")
     b.add_argument("--threads", type=int, help="backend intra-op threads (default: all cores but one)")
     b.add_argument("--max-frames", type=int, default=20, help="frames read per folder (default 20)")
+    b.add_argument("--pace", help="replay the backend's outputs at a fixed stage time: 'paper' (the paper's DPU "
+                                  "frame time at each size) or milliseconds; shows streaming at the board's ratio "
+                                  "of stage times")
     b.add_argument("--json", type=Path, default=Path("out/bench_softmax.json"), help="also writes the .md table")
     b.add_argument("--plot", type=Path)
     b.set_defaults(func=cmd_bench_softmax)

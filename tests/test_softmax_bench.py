@@ -13,7 +13,8 @@ from onnx import helper
 from conftest import BOAT, DATA, TUM
 from superpoint_dpu.cli import main
 from superpoint_dpu.evaluation.bench_plots import plot_softmax_bench
-from superpoint_dpu.evaluation.softmax_bench import (PlacementResult, format_tables, pick_folder,
+from superpoint_dpu.evaluation.paced_backend import PacedBackend, paced_stage_s
+from superpoint_dpu.evaluation.softmax_bench import (PAPER_TABLE_II, PlacementResult, format_tables, pick_folder,
                                                      run_softmax_bench, verified_matches)
 from superpoint_dpu.quantize.outliers import fix_points, set_fix_points
 from superpoint_dpu.quantize.ptq import quantize_superpoint
@@ -121,16 +122,64 @@ def test_bench_on_a_tiny_size_fills_every_column(models, tmp_path):
         assert result.backend_ms > 0 and result.serial_fps > 0 and result.stream_fps > 0
         assert result.bound_fps >= result.serial_fps * 0.5 and result.stream_identical
         assert 0 < result.verified_matches <= result.matches and result.frames_timed == 2 * size.frames_per_pass
-        assert len(result.stream_ratio_rounds) == len(result.stream_speedup_rounds) == 2
+        assert len(result.stream_ratio_rounds) == len(result.stream_speedup_rounds) == len(result.serial_fps_rounds) == 2
+        assert 0 < result.stream_gain_ceiling < 1 and result.paced_late == 0
     ps, sparse, dpu = (size.placements[p] for p in ("ps", "ps-sparse", "dpu"))
     assert ps.matches == sparse.matches and sparse.cells_evaluated < 1.0 == ps.cells_evaluated
     assert dpu.softmax_in_backend and not ps.softmax_in_backend
     table = format_tables(bench)
+    assert "Streaming over 3 cells" in table
     rows = [line for line in table.splitlines() if line.startswith("| 80×60 (run 80×56)")]
-    assert len(rows) == 4 and rows[0].count("|") == 2 + 4 * 3 + 1 and rows[1].count("|") == 14
+    assert len(rows) == 4 and rows[0].count("|") == 2 + 4 * 3 + 1 and rows[1].count("|") == 16
     json.dumps(bench.to_dict())
     png = plot_softmax_bench(bench, tmp_path / "bench.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_paced_bench_replays_the_emulation_at_the_given_stage_time(models):
+    bench = run_softmax_bench([TUM[0].parent], "int8", models[SOURCE], sizes=[(60, 80)], placements=["ps", "dpu"],
+                              rounds=2, min_pass_s=0.0, min_frames=3, progress=False, pace="8")
+    size = bench.sizes[0]
+    assert bench.pace == "8" and size.paced_ms == 8.0
+    plain = run_softmax_bench([TUM[0].parent], "int8", models[SOURCE], sizes=[(60, 80)], placements=["ps", "dpu"],
+                              rounds=2, min_pass_s=0.0, min_frames=3, progress=False)
+    for p, result in size.placements.items():
+        assert result.paced_late == 0 and result.backend_ms >= 8.0  # every timed call replayed, held 8 ms
+        assert result.stream_identical and result.matches == plain.sizes[0].placements[p].matches
+    assert "paced 8.00 ms" in format_tables(bench) and "replayed at a paced stage time (8 ms)" in format_tables(bench)
+
+
+def test_paced_backend_counts_misses_and_late_calls_and_keeps_outputs_read_only():
+    calls = []
+
+    class Inner:
+        name = "inner"
+        input, outputs, fixed_size = "in", {"semi": "s"}, (8, 8)
+
+        def run(self, x):
+            calls.append(x.sum())
+            return {"semi": x * 2}
+
+    paced = PacedBackend(Inner(), 0.001)
+    x = np.ones((1, 8, 8, 1), np.int8)
+    first, second = paced.run(x), paced.run(x.copy())
+    assert len(calls) == 1 and paced.misses == 1 and np.array_equal(first["semi"], second["semi"])
+    with pytest.raises(ValueError):
+        second["semi"][0, 0, 0, 0] = 5
+    assert paced.name == "inner paced 1 ms" and paced.fixed_size == (8, 8)
+    slow = PacedBackend(Inner(), 1e-9)
+    slow.run(x)
+    slow.run(x)
+    assert slow.late >= 1
+    assert paced_stage_s("paper", 128, 416, PAPER_TABLE_II) == pytest.approx(1 / 58.6)
+    assert paced_stage_s("17", 1, 1, PAPER_TABLE_II) == pytest.approx(0.017)
+    for bad, message in (("fast", "paper' or a stage time"), ("-3", "positive"), ("0", "positive")):
+        with pytest.raises(ConfigError, match=message):
+            paced_stage_s(bad, 128, 416, PAPER_TABLE_II)
+    with pytest.raises(ConfigError, match="paper's sizes only"):
+        paced_stage_s("paper", 100, 100, PAPER_TABLE_II)
+    with pytest.raises(ConfigError, match="positive number of seconds"):
+        PacedBackend(Inner(), 0)
 
 
 def test_bench_refuses_bad_requests(models):

@@ -134,6 +134,35 @@ def test_error_in_the_producer_reaches_the_caller_after_the_earlier_results():
     assert not stream_threads()
 
 
+def test_the_next_item_is_prepared_before_the_current_result_is_handed_over():
+    events = []
+
+    def prepare(k):
+        events.append(("prepare", k))
+        return k
+
+    def consume(k):
+        events.append(("consume", k))
+        return k
+    assert list(pipelined(range(30), lambda k: k, consume, prepare=prepare)) == list(range(30))
+    for k in range(29):  # the caller's post-processing never competes with the worker's preprocessing
+        assert events.index(("prepare", k + 1)) < events.index(("consume", k))
+
+
+def test_error_in_prepare_reaches_the_caller_after_the_earlier_results():
+    def prepare(k):
+        if k == 5:
+            raise Boom("cannot read frame 5")
+        return k
+
+    got = []
+    with pytest.raises(Boom, match="frame 5"):
+        for k in pipelined(range(100), lambda k: k, lambda k: k, prepare=prepare):
+            got.append(k)
+    assert got == [0, 1, 2, 3, 4]
+    assert not stream_threads()
+
+
 def test_interruption_in_the_frame_source_reaches_the_caller():
     def frames():
         yield 1
