@@ -19,8 +19,8 @@ import numpy as np
 from ..runtime.errors import ConfigError
 
 
-def _key(x: np.ndarray) -> Tuple[Tuple[int, ...], int]:
-    return x.shape, hash(x.tobytes())
+def _key(x: np.ndarray) -> Tuple[Tuple[int, ...], bytes]:
+    return x.shape, x.tobytes()  # the bytes themselves: an exact match, never a hash collision
 
 
 class PacedBackend:
@@ -42,22 +42,10 @@ class PacedBackend:
         self.fixed_size = getattr(inner, "fixed_size", None)
         self.misses = 0
         self.late = 0
-        self._cache: Dict[Tuple[Tuple[int, ...], int], Dict[str, np.ndarray]] = {}
+        self._cache: Dict[Tuple[Tuple[int, ...], bytes], Dict[str, np.ndarray]] = {}
 
     def reset_counters(self) -> None:
         self.misses = self.late = 0
-
-    def _compute(self, x: np.ndarray) -> Dict[str, np.ndarray]:
-        key = _key(x)
-        out = self._cache.get(key)
-        if out is None:
-            out = {}
-            for role, value in self.inner.run(x).items():
-                value = np.array(value, copy=True)
-                value.setflags(write=False)  # replayed many times: the post-processing must not change it
-                out[role] = value
-            self._cache[key] = out
-        return out
 
     def run(self, x: np.ndarray) -> Dict[str, np.ndarray]:
         t0 = time.perf_counter()
@@ -65,7 +53,12 @@ class PacedBackend:
         out = self._cache.get(key)
         if out is None:
             self.misses += 1
-            out = self._compute(x)
+            out = {}
+            for role, value in self.inner.run(x).items():
+                value = np.array(value, copy=True)
+                value.setflags(write=False)  # replayed many times: the post-processing must not change it
+                out[role] = value
+            self._cache[key] = out
         remaining = self.stage_s - (time.perf_counter() - t0)
         if remaining > 0:
             time.sleep(remaining)
@@ -92,4 +85,3 @@ def paced_stage_s(pace, height: int, width: int, paper_table) -> float:
     if not ms > 0:
         raise ConfigError(f"--pace must be a positive number of milliseconds, got {pace!r}")
     return ms / 1e3
-

@@ -302,7 +302,7 @@ def bench_size(make_pipeline: Callable[[str], SuperPoint], frames: List[np.ndarr
         if isinstance(sp.backend, PacedBackend):
             for frame in frames:
                 sp.detect(frame)
-            sp.backend.misses = sp.backend.late = 0
+            sp.backend.reset_counters()
         for k in range(max(1, warmup)):
             t0 = time.perf_counter()
             sp.detect(frames[k % len(frames)])
