@@ -466,12 +466,12 @@ class QatConfig:
     """What and how to train. ``size`` (H, W) multiples of 8; ``device`` "cpu" or "cuda"."""
 
     bits: str = "8"
-    steps: int = 300
+    steps: int = 200
     batch: int = 2
     size: Tuple[int, int] = (240, 320)
     lr: float = 1e-4
     fix_point_lr: float = 5e-3
-    distill: float = 1.0
+    distill: float = 4.0
     descriptor_weight: float = 1.0
     positive_margin: float = 1.0
     negative_margin: float = 0.2

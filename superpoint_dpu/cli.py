@@ -416,10 +416,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", type=Path, help="start from this QAT checkpoint (e.g. INT4 for INT3 and 4-2-4)")
     p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, labels/, export/")
     p.add_argument("--labels", type=Path, help="label folder (default OUT/labels, made if missing)")
-    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--steps", type=int, default=200)
     p.add_argument("--batch", type=int, default=2, help="image pairs per step (default 2)")
     p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--distill", type=float, default=1.0, help="weight of the distillation to FP32 (0: off)")
+    p.add_argument("--distill", type=float, default=4.0,
+                   help="weight of the distillation to FP32 (default 4; 0: off)")
     p.add_argument("--export-size", type=_size, default=(480, 640),
                    help="export the trained model at HxW (default 480x640)")
     p.set_defaults(func=cmd_qat)
