@@ -162,7 +162,7 @@ def make_labels(images: np.ndarray, paths: Sequence[str], out_dir, config: Adapt
             write_bytes_atomic(target, _npz_bytes(label))
             cached = {"file": target.name, "image": str(path), "image_sha256": key,
                       "points": int(len(label.keypoints))}
-        entries.append(cached)
+        entries.append({**cached, "image": str(path)})  # same file and content, maybe another folder now
     write_json_atomic(index_path, {**settings, "labels": entries})
     return index_path
 

@@ -143,7 +143,7 @@ def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weight
 
 def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, plain_labels):
     model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
-    config = qat.QatConfig(size=SIZE, lr=1e-3, fix_point_lr=0.0)
+    config = qat.QatConfig(size=SIZE, fix_point_lr=0.0)  # the training defaults (lr 1e-4, distillation 4)
     batch = qat.make_batch(images.images, plain_labels, [0, 1], np.random.default_rng(0),
                            AdaptationConfig(**config.warp))
     optimizer = qat._optimizer(model, config)
@@ -232,6 +232,14 @@ def test_labels_are_consistent_under_a_known_warp(float_model, tmp_path):
     make_labels(image[None], paths, tmp_path / "labels", config, device="cpu", progress=False)
     assert next((tmp_path / "labels").glob("*.npz")).stat().st_mtime_ns == first  # cached
     assert len(load_labels(index.parent, paths, (height, width))) == 1
+    moved = tmp_path / "elsewhere" / "1.png"  # the same image in another folder (another checkout, venv)
+    moved.parent.mkdir()
+    moved.write_bytes((BOAT / "1.png").read_bytes())
+    make_labels(image[None], [str(moved)], tmp_path / "labels", config, device="cpu", progress=False)
+    assert next((tmp_path / "labels").glob("*.npz")).stat().st_mtime_ns == first  # still cached
+    assert len(load_labels(index.parent, [str(moved)], (height, width))) == 1
+    with pytest.raises(ConfigError, match="other images"):
+        load_labels(index.parent, paths, (height, width))
     with pytest.raises(ConfigError, match="240x320"):
         load_labels(index.parent, paths, (240, 320))
 
