@@ -19,11 +19,11 @@ from ..runtime.descriptors import sample_descriptors
 from ..runtime.emulation import EmulationBackend
 from ..runtime.errors import ModelError, SuperPointDpuError
 from ..runtime.pipeline import SuperPoint
+from ..runtime.postprocess import PLACEMENTS
 from ..runtime.preprocess import float_input, preprocess, quantize_input
 from ..runtime.tensors import dequantize
 from .detector_metrics import matching_metrics
 
-PLACEMENTS = ("ps", "ps-sparse", "dpu")
 
 
 @dataclass
@@ -152,9 +152,9 @@ def format_report(report: FidelityReport) -> str:
     lines = [f"fidelity of {report.int8_model} against {report.fp32_model} at {report.size[0]}x{report.size[1]}, "
              f"{report.images} images, emulation rounding {report.rounding}",
              f"semi: SQNR {t['semi']['sqnr_db']:.1f} dB (min {t['semi']['sqnr_db_min']:.1f}), max error "
-             f"{t['semi']['max_error_steps']:.0f} steps of 2^-{t['semi']['fix_point']}",
+             f"{t['semi']['max_error_steps']:.0f} steps of 2^{-t['semi']['fix_point']}",
              f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
-             f"{t['desc']['max_error_steps']:.0f} steps of 2^-{t['desc']['fix_point']}",
+             f"{t['desc']['max_error_steps']:.0f} steps of 2^{-t['desc']['fix_point']}",
              "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}".format(
                  report.keypoints["int8_within_1px"], report.keypoints["int8_within_3px"],
                  report.keypoints["fp32_within_1px"], report.keypoints["fp32_within_3px"]),
