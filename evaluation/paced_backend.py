@@ -5,8 +5,9 @@ for the post-processing of frame n. The INT8 emulation on a PC cannot show this,
 on the same CPU cores as the post-processing and is 100-1000x slower than the DPU, so the
 post-processing is a negligible share of a frame and streaming has almost nothing to hide.
 ``PacedBackend`` puts the board's stage-time ratio back: each input's outputs are computed once by the
-wrapped backend (the benchmark runs every frame once before it times), and every later ``run`` returns them after holding the call for a fixed
-stage time, sleeping with the GIL released as a thread waiting on a DPU job does. The
+wrapped backend (the benchmark runs every frame once before it times), and every later ``run``
+returns them after holding the call for a fixed stage time, sleeping with the GIL released as a
+thread waiting on a DPU job does. The
 post-processing, the pipeline and the streaming code that run on these outputs are the real ones.
 
 Used by ``bench softmax --pace``; nothing else in the runtime knows about it.

@@ -20,7 +20,7 @@ The stage times are also taken inside the streamed passes, so that the overlap's
 stream_fps * max(in-stream stage times), is reported apart from the load's drift.
 
 Streaming can gain at most t_post / (t_stage1 + t_post) over serial. On the emulation backend that is
-0.3-5 % (the emulation is 100-1000x slower than the DPU), less than the pass-to-pass timing noise of a
+0.2-6 % (the emulation is 100-1000x slower than the DPU), less than the pass-to-pass timing noise of a
 shared machine, so the report gives, next to each stream / serial ratio, its range over the rounds,
 that ceiling, and the serial passes' own spread. ``pace`` (``--pace paper`` or milliseconds) replaces
 the backend's time by a fixed stage time (``evaluation/paced_backend.py``: the emulation's outputs
