@@ -5,10 +5,14 @@
 * descriptors: cosine between FP32 and INT8 descriptors sampled at the FP32 keypoints;
 * homography pairs: matches, matching precision @1/@3 px and homography correctness @3 px
   (corner error, EVALUATION.md) for FP32 and INT8 with each softmax placement;
-* a per-tensor sensitivity table (quantise one tensor at a time, the rest in float).
+* a per-tensor sensitivity table (quantise one tensor at a time, the rest in float);
+* optionally the noise floor of the pair metrics: the pairs again, ``noise_repeats`` times, with
+  every pixel moved by -1, 0 or +1 grey level (seeded). On a few pairs one pair decides H@3, and
+  a change that small moves it for FP32 itself; the repeats say how far apart FP32 and INT8 are
+  beyond that (``noise_summary``).
 """
-from dataclasses import asdict, dataclass, field
-from typing import Dict, List, Optional, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -40,6 +44,7 @@ class FidelityReport:
     pair_rows: List[Dict] = field(default_factory=list)
     cells_evaluated: float = float("nan")
     sensitivity: List[Dict] = field(default_factory=list)
+    noise: Dict[str, Dict[str, List[float]]] = field(default_factory=dict)  # config -> metric -> per repeat
 
     def to_dict(self) -> Dict:
         return asdict(self)
@@ -78,10 +83,14 @@ def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
 
 
 def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=(), max_keypoints: int = 1000,
-             sensitivity_images: int = 0, progress: bool = True, rounding: str = "dpu") -> FidelityReport:
+             sensitivity_images: int = 0, progress: bool = True, rounding: str = "dpu",
+             noise_repeats: int = 0) -> FidelityReport:
     """The full report. ``images``: preprocessed-size arrays at the models' size; ``pairs``:
     HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode); ``rounding``
-    of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even)."""
+    of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even);
+    ``noise_repeats``: pair metrics again on that many grey-level-perturbed copies of the pairs."""
+    if noise_repeats < 0:
+        raise SuperPointDpuError(f"noise repeats must be 0 or more, got {noise_repeats}")
     fp32 = OnnxBackend(fp32_model)
     int8 = EmulationBackend(int8_model, softmax_in_model=True, rounding=rounding)
     if fp32.fixed_size != int8.fixed_size:
@@ -118,6 +127,12 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
         cells_evaluated=float(np.mean(cells)))
     if pairs:
         report.pair_rows, report.pairs = pair_metrics(sp32, sp8, pairs, progress)
+        for k in range(noise_repeats):
+            rng = np.random.default_rng(k)
+            _, means = pair_metrics(sp32, sp8, pairs, progress, lambda im: grey_level_noise(im, rng))
+            for config, m in means.items():
+                for metric in NOISE_METRICS:
+                    report.noise.setdefault(config, {}).setdefault(metric, []).append(m[metric])
     if sensitivity_images:
         from ..quantize.ptq import check_dpu_quantization
         from ..quantize.sensitivity import sensitivity_table
@@ -129,10 +144,26 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
     return report
 
 
-def pair_metrics(sp32: SuperPoint, sp8: SuperPoint, pairs, progress: bool = True):
-    """(per-pair rows, means per configuration) for FP32 and INT8 x each placement."""
+NOISE_METRICS = ("precision@3px", "homography@3px")
+
+
+def grey_level_noise(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``image`` with every value moved by -1, 0 or +1 grey level (of 255 for float images), clipped."""
+    step = rng.integers(-1, 2, image.shape)
+    if np.issubdtype(image.dtype, np.integer):
+        info = np.iinfo(image.dtype)
+        return np.clip(image.astype(np.int64) + step, info.min, info.max).astype(image.dtype)
+    return np.clip(image + step / 255.0, 0.0, 1.0).astype(image.dtype)
+
+
+def pair_metrics(sp32: SuperPoint, sp8: SuperPoint, pairs, progress: bool = True,
+                 perturb: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+    """(per-pair rows, means per configuration) for FP32 and INT8 x each placement; ``perturb``
+    is applied to every image first (FP32 and INT8 see the same perturbed image)."""
     rows = []
     for pair in tqdm(pairs, desc="pairs", unit="pair", disable=not progress):
+        if perturb is not None:
+            pair = replace(pair, image1=perturb(pair.image1), image2=perturb(pair.image2))
         height, width = pair.image1.shape[:2]
         a32, b32 = sp32.detect(pair.image1), sp32.detect(pair.image2)
         a8 = sp8.detect_placements(pair.image1, PLACEMENTS)
@@ -166,9 +197,41 @@ def format_report(report: FidelityReport) -> str:
         for config, m in report.pairs.items():
             lines.append(f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>9.3f} {m['precision@3px']:>9.3f} "
                          f"{m['homography@3px']:>7.3f}")
+    if report.noise:
+        lines += format_noise(report)
     if report.sensitivity:
         from ..quantize.sensitivity import Sensitivity, format_table
 
         lines.append("most harmful single tensors (the rest in float):")
         lines.append(format_table([Sensitivity(**r) for r in report.sensitivity], limit=10))
     return "\n".join(lines)
+
+
+def noise_summary(report: FidelityReport) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """Per configuration and metric: the mean over the clean run and the repeats, their min and
+    max, and the mean's difference to FP32 (negative: INT8 below FP32)."""
+    out: Dict[str, Dict[str, Dict[str, float]]] = {}
+    for config, metrics in report.noise.items():
+        for metric, values in metrics.items():
+            runs = [report.pairs[config][metric]] + list(values)
+            out.setdefault(config, {})[metric] = {"mean": float(np.mean(runs)), "min": float(np.min(runs)),
+                                                  "max": float(np.max(runs)), "runs": len(runs)}
+    for config in out:
+        for metric in out[config]:
+            out[config][metric]["vs_fp32"] = out[config][metric]["mean"] - out["fp32"][metric]["mean"]
+    return out
+
+
+def format_noise(report: FidelityReport) -> List[str]:
+    summary = noise_summary(report)
+    runs = next(iter(next(iter(summary.values())).values()))["runs"]
+    lines = [f"noise floor: the pairs as they are and {runs - 1} times with every pixel moved by -1/0/+1 grey "
+             f"level (mean [min-max] over {runs} runs; vs fp32: difference of the means)",
+             f"{'configuration':<16} {'prec@3px':>22} {'vs fp32':>8} {'H@3px':>22} {'vs fp32':>8}"]
+    for config, m in summary.items():
+        cells = []
+        for metric in NOISE_METRICS:
+            v = m[metric]
+            cells.append(f"{v['mean']:.3f} [{v['min']:.3f}-{v['max']:.3f}]".rjust(22) + f" {v['vs_fp32']:>+8.3f}")
+        lines.append(f"{config:<16} " + " ".join(cells))
+    return lines

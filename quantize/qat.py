@@ -23,6 +23,7 @@ descriptor hinge loss over the warped pair — plus optional distillation to the
 INT8 model close to the FP32 reference where the few training images say little.
 """
 import io
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -461,6 +462,9 @@ def load_qat_model(path, spec: Optional[BitSpec] = None):
 
 # ---------------------------------------------------------------- training
 
+LR_SCHEDULES = ("cosine", "constant")
+
+
 @dataclass
 class QatConfig:
     """What and how to train. ``size`` (H, W) multiples of 8; ``device`` "cpu" or "cuda"."""
@@ -471,6 +475,7 @@ class QatConfig:
     size: Tuple[int, int] = (240, 320)
     lr: float = 1e-4
     fix_point_lr: float = 5e-3
+    lr_schedule: str = "constant"
     distill: float = 4.0
     descriptor_weight: float = 1.0
     positive_margin: float = 1.0
@@ -489,6 +494,8 @@ class QatConfig:
             raise ConfigError(f"the training size must be multiples of 8 and at least 32x32, got {self.size}")
         if self.steps < 0 or self.batch < 1:
             raise ConfigError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
 
@@ -610,6 +617,25 @@ def qat_losses(model, teacher, batch, config: QatConfig, device) -> Dict[str, "o
     return terms
 
 
+def lr_factor(config: QatConfig, step: int) -> float:
+    """The multiplier of both learning rates at ``step`` (0-based) of ``config.steps``.
+
+    "cosine" anneals from 1 to 0 over the run, so the last steps barely move the weights or the fix
+    points. At 200 steps it did not beat "constant" (docs/QAT.md); it is there for longer runs.
+    A resumed run with a larger ``steps`` stretches the cosine, so the learning rate rises again.
+    """
+    if config.lr_schedule == "constant" or config.steps <= 0:
+        return 1.0
+    return 0.5 * (1.0 + math.cos(math.pi * min(step, config.steps) / config.steps))
+
+
+def _set_lr(optimizer, config: QatConfig, step: int) -> float:
+    factor = lr_factor(config, step)
+    for group, base in zip(optimizer.param_groups, (config.lr, config.fix_point_lr)):
+        group["lr"] = base * factor
+    return factor
+
+
 def _optimizer(model, config: QatConfig):
     import torch
 
@@ -681,11 +707,12 @@ def train(images: np.ndarray, labels, out_dir, config: QatConfig = QatConfig(), 
         terms = qat_losses(model, teacher, batch, config, device)
         optimizer.zero_grad()
         terms["total"].backward()
+        factor = _set_lr(optimizer, config, step)
         optimizer.step()
         moves += model.enforce_dpu_limits()
         row = {k: float(v.detach()) for k, v in terms.items()}
         history.append(row)
-        bar.set_postfix({k: f"{v:.3f}" for k, v in row.items()})
+        bar.set_postfix({**{k: f"{v:.3f}" for k, v in row.items()}, "lr": f"{config.lr * factor:.1e}"})
         done = step + 1
         if done % config.checkpoint_every == 0 or done == config.steps:
             save_checkpoint(checkpoint, model, optimizer, done,
@@ -700,7 +727,12 @@ RUN_ONLY = ("steps", "checkpoint_every", "device")  # may change when a run is r
 
 
 def _same_run(saved: Dict, current: Dict) -> bool:
-    """Whether a checkpoint's config is the current run's, up to how long and where it runs."""
+    """Whether a checkpoint's config is the current run's, up to how long and where it runs.
+
+    A setting the checkpoint lacks (it was written before the setting existed) counts as its default.
+    """
+    defaults = asdict(QatConfig())
+    saved = {**{k: defaults[k] for k in current if k not in saved and k in defaults}, **saved}
     return {k: v for k, v in saved.items() if k not in RUN_ONLY} == \
         {k: v for k, v in current.items() if k not in RUN_ONLY}
 

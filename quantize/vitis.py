@@ -131,7 +131,11 @@ def import_nndct():
 
 
 def board_target(board: str = DEFAULT_BOARD, vai: str = DEFAULT_VAI) -> str:
-    """The board's DPU fingerprint as vai_q_pytorch's ``target`` takes it ("0x101000016010407" for a KV260, 2.5)."""
+    """The board's DPU fingerprint as vai_q_pytorch's ``target`` takes it ("0x101000016010407" for a KV260, 2.5).
+
+    Lower-case "0x": the Inspector treats a target as a fingerprint only when it starts with "0x",
+    and looks anything else up as a DPU architecture name.
+    """
     from ..overlays.boards import get_board
 
     return "0x{:x}".format(get_board(board).expected_fingerprint(vai))

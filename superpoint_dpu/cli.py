@@ -192,7 +192,8 @@ def cmd_fidelity(args) -> int:
     images = [fit_to_size(read_image(p), *size)[0] for p in list_images(args.images)] if args.images else []
     pairs = list(load_pairs(args.pairs, size)) if args.pairs else []
     report = fidelity(args.fp32, args.int8, images, pairs, max_keypoints=args.max_keypoints,
-                      sensitivity_images=args.sensitivity_images, rounding=args.rounding)
+                      sensitivity_images=args.sensitivity_images, rounding=args.rounding,
+                      noise_repeats=args.noise_repeats)
     print(format_report(report))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -281,7 +282,7 @@ def cmd_qat(args) -> int:
     from .quantize.qat_export import export_qat, format_export
 
     config = QatConfig(bits=args.bits, steps=args.steps, batch=args.batch, size=args.size, lr=args.lr,
-                       distill=args.distill, seed=args.seed, device=args.device)
+                       lr_schedule=args.lr_schedule, distill=args.distill, seed=args.seed, device=args.device)
     data = _training_images(args, args.size)
     labels_dir = args.labels or args.out / "labels"
     make_labels(data.images, data.paths, labels_dir, _adaptation(args), weights=args.weights, device=args.device)
@@ -402,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="emulation rounding of activations: the DPU's half up (default) or onnxruntime's ties to even")
     p.add_argument("--sensitivity-images", type=int, default=2,
                    help="images for the per-tensor sensitivity table (0: skip it)")
+    p.add_argument("--noise-repeats", type=int, default=0, metavar="K",
+                   help="evaluate the pairs K more times with every pixel moved by -1/0/+1 grey level, to show "
+                        "how much the pair metrics move on their own (default 0)")
     p.add_argument("--json", type=Path)
     p.set_defaults(func=cmd_fidelity)
 
@@ -419,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--batch", type=int, default=2, help="image pairs per step (default 2)")
     p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                   help="constant (default), or cosine: anneal both learning rates to 0 over the run")
     p.add_argument("--distill", type=float, default=4.0,
                    help="weight of the distillation to FP32 (default 4; 0: off)")
     p.add_argument("--export-size", type=_size, default=(480, 640),

@@ -13,7 +13,7 @@ from superpoint_dpu.models.superpoint import MagicLeapSuperPoint
 from superpoint_dpu.quantize.calibration import CalibrationError, CalibrationReader, load_calibration_set
 from superpoint_dpu.quantize.ptq import PtqConfig, QuantizationError, check_dpu_quantization, quantize_superpoint
 from superpoint_dpu.runtime.emulation import EmulationBackend, with_dpu_rounding
-from superpoint_dpu.runtime.errors import BackendError, ModelError
+from superpoint_dpu.runtime.errors import BackendError, ModelError, SuperPointDpuError
 from superpoint_dpu.runtime.io import read_image
 from superpoint_dpu.runtime.pipeline import SuperPoint
 from superpoint_dpu.runtime.postprocess import PostprocessConfig, postprocess
@@ -184,6 +184,29 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
     assert report.sensitivity and {"tensor", "sqnr_semi_db", "desc_cosine"} <= set(report.sensitivity[0])
     text = format_report(report)
     assert "int8 dpu" in text and "most harmful" in text
+
+
+def test_fidelity_noise_repeats_perturb_by_one_grey_level(int8_model):
+    from superpoint_dpu.evaluation.fidelity import fidelity, format_report, grey_level_noise, noise_summary
+    from superpoint_dpu.evaluation.hpatches import load_pairs
+
+    pair = list(load_pairs(BOAT, (H, W)))[0]
+    noisy = grey_level_noise(pair.image1, np.random.default_rng(0))
+    step = noisy.astype(int) - pair.image1.astype(int)
+    assert noisy.dtype == pair.image1.dtype and set(np.unique(step)) <= {-1, 0, 1} and np.mean(step != 0) > 0.5
+    assert np.array_equal(noisy, grey_level_noise(pair.image1, np.random.default_rng(0)))  # seeded
+    assert grey_level_noise(np.zeros((2, 2), np.uint8), np.random.default_rng(0)).min() == 0  # clipped
+    report = fidelity(int8_model.fp32_model, int8_model.model, pairs=[pair], progress=False, noise_repeats=2)
+    assert set(report.noise) == set(report.pairs)
+    assert all(len(v) == 2 for m in report.noise.values() for v in m.values())
+    summary = noise_summary(report)
+    h = summary["int8 ps"]["homography@3px"]
+    runs = [report.pairs["int8 ps"]["homography@3px"]] + report.noise["int8 ps"]["homography@3px"]
+    assert h["runs"] == 3 and h["mean"] == pytest.approx(np.mean(runs)) and h["min"] <= h["mean"] <= h["max"]
+    assert summary["fp32"]["precision@3px"]["vs_fp32"] == 0.0
+    assert "noise floor" in format_report(report)
+    with pytest.raises(SuperPointDpuError, match="noise repeats"):
+        fidelity(int8_model.fp32_model, int8_model.model, pairs=[pair], progress=False, noise_repeats=-1)
 
 
 def test_outlier_aware_fix_points_respect_the_dpu_shift_limits(int8_model, tmp_path):

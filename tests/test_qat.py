@@ -3,6 +3,7 @@
 Real images from tests/data at tiny sizes, the real default weights; QAT itself runs a few steps only.
 """
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -49,7 +50,8 @@ def plain_labels(float_model, images):
 def trained(tmp_path_factory, images, plain_labels, weights_path):
     """A 2-step INT8 QAT run (its checkpoint), then resumed to 3 steps."""
     out = tmp_path_factory.mktemp("qat")
-    config = qat.QatConfig(steps=2, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2)
+    config = qat.QatConfig(steps=2, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2,
+                           lr_schedule="cosine")
     qat.train(images.images, plain_labels, out, config, weights=weights_path, progress=False)
     config.steps = 3
     result = qat.train(images.images, plain_labels, out, config, weights=weights_path, progress=False)
@@ -163,6 +165,19 @@ def test_training_is_resumable_and_checkpointed(trained):
     payload = qat.read_checkpoint(checkpoint)
     assert payload["step"] == 3 and len(payload["state"]["history"]) == 3
     assert len(result.losses) == 3 and all(np.isfinite(r["total"]) for r in result.losses)
+
+
+def test_cosine_schedule_anneals_both_learning_rates(trained):
+    checkpoint, _ = trained
+    config = qat.QatConfig(steps=3, size=SIZE, lr_schedule="cosine")  # as the fixture trained
+    assert [qat.lr_factor(config, s) for s in (0, 3)] == [1.0, 0.0]
+    assert qat.lr_factor(qat.QatConfig(steps=3, size=SIZE), 2) == 1.0  # the default: constant
+    groups = qat.read_checkpoint(checkpoint)["optimizer"]["param_groups"]  # after step 2 of 3 (0-based)
+    assert np.allclose([g["lr"] for g in groups], [config.lr * 0.25, config.fix_point_lr * 0.25])
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        qat.QatConfig(lr_schedule="step")
+    older = {k: v for k, v in asdict(qat.QatConfig()).items() if k != "lr_schedule"}  # before the setting
+    assert qat._same_run(older, asdict(qat.QatConfig())) and not qat._same_run(older, asdict(config))
 
 
 def test_shift_limits_are_enforced(float_model, images):

@@ -215,6 +215,7 @@ def test_outside_the_docker_the_error_says_how_to_get_there(monkeypatch, tmp_pat
         vitis.run("ptq", [TUM_DIR], 60, 80, tmp_path / "out")
     with pytest.raises(vitis.ConfigError, match="unknown board"):
         vitis.board_target("ultra96x")
+    assert vitis.board_target() == "0x101000016010407"  # lower-case 0x, or the Inspector takes it for a name
 
 
 _SCRIPT = """
