@@ -262,7 +262,8 @@ def _training_images(args, size):
 def _adaptation(args):
     from .quantize.labels import AdaptationConfig
 
-    return AdaptationConfig(num_homographies=args.homographies, seed=args.seed)
+    seed = args.seed if args.label_seed is None else args.label_seed
+    return AdaptationConfig(num_homographies=args.homographies, seed=seed)
 
 
 def cmd_labels(args) -> int:
@@ -332,6 +333,9 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", type=Path, help="float weights (default: the built-in)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--label-seed", type=int,
+                        help="seed of the labels' random homographies (default: --seed); keep it fixed to train "
+                             "with other seeds on the same cached labels")
 
 
 def build_parser() -> argparse.ArgumentParser:

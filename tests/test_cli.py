@@ -73,3 +73,14 @@ def test_user_errors_exit_2_with_a_message(capsys, argv, message):
 def test_console_script_is_installed():
     proc = subprocess.run([sys.executable, "-m", "superpoint_dpu.cli", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "bench" in proc.stdout
+
+
+def test_label_seed_defaults_to_the_seed_and_can_be_fixed():
+    from superpoint_dpu.cli import _adaptation, build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["qat", "--images", "x", "--out", "o", "--seed", "3"])
+    assert (args.seed, _adaptation(args).seed) == (3, 3)
+    args = parser.parse_args(["qat", "--images", "x", "--out", "o", "--seed", "3", "--label-seed", "0"])
+    assert (args.seed, _adaptation(args).seed) == (3, 0)
+    assert _adaptation(parser.parse_args(["labels", "--images", "x", "--out", "o", "--label-seed", "5"])).seed == 5
