@@ -462,7 +462,7 @@ def load_qat_model(path, spec: Optional[BitSpec] = None):
 
 # ---------------------------------------------------------------- training
 
-LR_SCHEDULES = ("cosine", "constant")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass

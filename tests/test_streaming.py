@@ -120,15 +120,22 @@ def test_error_in_the_consumer_stops_the_worker_and_reaches_the_caller():
     assert len(started) < 10  # stopped, not run to the end
 
 
-def test_error_in_the_producer_reaches_the_caller_after_the_earlier_results():
-    def produce(k):
+def _fail_at_5(message):
+    def stage(k):
         if k == 5:
-            raise Boom("backend failed")
+            raise Boom(message)
         return k
+    return stage
 
+
+@pytest.mark.parametrize("failing", ["produce", "prepare"])
+def test_error_in_a_worker_stage_reaches_the_caller_after_the_earlier_results(failing):
+    """An error producing (backend) or preparing (reading, preprocessing) item 5 hands 0-4 over first."""
+    stages = {"produce": lambda k: k, "prepare": None}  # the producer case streams without a prepare stage
+    stages[failing] = _fail_at_5(f"{failing} failed at 5")
     got = []
-    with pytest.raises(Boom, match="backend failed"):
-        for k in pipelined(range(100), produce, lambda k: k):
+    with pytest.raises(Boom, match=f"{failing} failed at 5"):
+        for k in pipelined(range(100), stages["produce"], lambda k: k, prepare=stages["prepare"]):
             got.append(k)
     assert got == [0, 1, 2, 3, 4]
     assert not stream_threads()
@@ -147,20 +154,6 @@ def test_the_next_item_is_prepared_before_the_current_result_is_handed_over():
     assert list(pipelined(range(30), lambda k: k, consume, prepare=prepare)) == list(range(30))
     for k in range(29):  # the caller's post-processing never competes with the worker's preprocessing
         assert events.index(("prepare", k + 1)) < events.index(("consume", k))
-
-
-def test_error_in_prepare_reaches_the_caller_after_the_earlier_results():
-    def prepare(k):
-        if k == 5:
-            raise Boom("cannot read frame 5")
-        return k
-
-    got = []
-    with pytest.raises(Boom, match="frame 5"):
-        for k in pipelined(range(100), lambda k: k, lambda k: k, prepare=prepare):
-            got.append(k)
-    assert got == [0, 1, 2, 3, 4]
-    assert not stream_threads()
 
 
 def test_interruption_in_the_frame_source_reaches_the_caller():
