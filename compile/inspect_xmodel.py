@@ -1,6 +1,6 @@
 """Will this xmodel run SuperPoint on this board under pynq_dpu? The verdict, a text summary and a JSON report.
 
-What pynq_dpu 2.5 does with a compiled xmodel (docs/VITIS_AI_NOTES.md): it takes the root's DPU children, asserts
+What pynq_dpu 2.5 does with a compiled xmodel (docs/TOOLCHAIN.md, "pynq_dpu 2.5"): it takes the root's DPU children, asserts
 there is exactly one, silently drops CPU subgraphs, and VART aborts the whole process when the DPU subgraph's
 fingerprint does not match the overlay's. Each of these is checked here, before the file reaches VART.
 

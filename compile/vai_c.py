@@ -1,7 +1,7 @@
 """Compile a quantised ``*_int.xmodel`` with ``vai_c_xir`` for a board, and refuse a result pynq_dpu cannot run.
 
 Arch files: ``compile/arch/<board>_vai<version>.json`` (e.g. ``kv260_vai2.5.json``), one per board and Vitis AI
-version, each holding only ``{"fingerprint": "0x..."}``: docs/VITIS_AI_NOTES.md ("Compiling") says an arch.json may
+version, each holding only ``{"fingerprint": "0x..."}``: docs/TOOLCHAIN.md ("vai_c_xir") says an arch.json may
 be just that. Every board here is a DPUCZDX8G_ISA1_B4096, so the files differ only by version (2.5:
 0x101000016010407; 3.0 and 3.5: 0x101000056010407); one file per board keeps the command line naming the board.
 

@@ -1,7 +1,7 @@
 """Read a Vitis AI xmodel (``serial_v2.Graph`` protobuf) into plain dataclasses.
 
 The schema is built here, at import time, from a FileDescriptorProto that names only the fields
-this package needs (see docs/VITIS_AI_NOTES.md, "The xmodel file"); everything else in the file is
+this package needs (see docs/TOOLCHAIN.md, "The xmodel file"); everything else in the file is
 skipped by protobuf as unknown fields. No generated ``_pb2`` code and no ``protoc`` are needed, and
 neither Xilinx's ``xir`` nor ``vart`` (which are not on PyPI).
 

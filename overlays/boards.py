@@ -1,18 +1,24 @@
 """The boards superpoint-dpu supports, their prebuilt DPU overlays, and loading that overlay through pynq_dpu.
 
-Facts (docs/VITIS_AI_NOTES.md): the DPU-PYNQ 2.5 overlays are DPUCZDX8G B4096 with 1 core on KV260 and KR260
+Facts (docs/TOOLCHAIN.md, "Fingerprints and the fingerprint check" and "pynq_dpu 2.5"): the DPU-PYNQ 2.5 overlays are DPUCZDX8G B4096 with 1 core on KV260 and KR260
 (300 MHz, DSP clock 600 MHz), B4096 with 2 cores on ZCU102 and ZCU104, and B1600 on Ultra96; none has the optional
 softmax IP. vai_c_xir writes 0x101000016010407 for B4096 in Vitis AI 2.5 and 0x101000056010407 in 3.0/3.5. What
-those notes do not state (the B1600 fingerprint, the ZCU10x and Ultra96 clocks, Ultra96's core count) is None here,
-never a guess.
+the project has not verified (the B1600 fingerprint, the ZCU10x and Ultra96 clocks, Ultra96's core count) is None
+here, never a guess.
 
 Bitstream: ``DpuOverlay("dpu.bit")`` looks in the working directory, then in pynq_dpu's package folder, where
 ``pip install pynq-dpu`` puts the board's ``dpu.bit`` and ``dpu.xclbin``. It derives the .xclbin name by
-``basename.rstrip(".bit")``, a strip of the *characters* '.', 'b', 'i', 't': ``my_kit.bit`` needs ``my_k.xclbin``.
+``basename.rstrip(".bit")``, a strip of the *characters* '.', 'b', 'i', 't': ``my_kit.bit`` needs ``my_k.xclbin``,
+and copies it to /usr/lib under its own name, while ``load_model`` always points /etc/vart.conf at
+/usr/lib/dpu.xclbin. So for a bitstream not named dpu.bit, ``xclbin_for_vart`` puts its .xclbin at
+/usr/lib/dpu.xclbin before the model is loaded; pynq_dpu copies its own dpu.xclbin there again whenever
+dpu.bit is downloaded, so nothing is lost.
 
 Board-side module: standard library only at import; pynq_dpu is imported inside ``load_overlay``.
 """
 import os
+import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Tuple, Union
@@ -29,7 +35,9 @@ DEFAULT_BITSTREAM = "dpu.bit"
 
 # What vai_c_xir writes for DPUCZDX8G_ISA1_B4096, per Vitis AI version (3.x adds argmax, bit 30).
 B4096_FINGERPRINTS = {"2.5": 0x101000016010407, "3.0": 0x101000056010407, "3.5": 0x101000056010407}
-_UNKNOWN = "unknown here (docs/VITIS_AI_NOTES.md does not record it)"
+_UNKNOWN = "unknown here (not verified in the sources docs/TOOLCHAIN.md cites)"
+VART_XCLBIN = "dpu.xclbin"  # the file /etc/vart.conf names after pynq_dpu's check_vart_config, in XCL_DST_PATH
+XCL_DST_PATH = "/usr/lib"  # pynq_dpu/dpu.py@v2.5.0; read from pynq_dpu's module when it has one
 
 
 @dataclass(frozen=True)
@@ -215,7 +223,38 @@ def load_overlay(board: Optional[str] = None, bitstream: Optional[PathLike] = No
     pynq_dpu = _import_pynq_dpu()
     module_file = getattr(pynq_dpu, "__file__", None)
     files = locate_overlay(board, bitstream, Path(module_file).parent if module_file else None)
-    return pynq_dpu.DpuOverlay(str(files.bitstream))
+    try:
+        return pynq_dpu.DpuOverlay(str(files.bitstream))
+    except (FileNotFoundError, ValueError) as exc:  # dpu.py@v2.5.0: no .bit, no .xclbin, no /usr/lib
+        raise ConfigError(f"pynq_dpu could not program {files.bitstream} ({exc}); reinstall the {files.board.overlay}"
+                          f" overlay or point ${BITSTREAM_ENV} at a .bit with its .xclbin") from exc
+
+
+def xclbin_for_vart(overlay) -> Optional[str]:
+    """Make VART use the .xclbin of the bitstream ``overlay`` programmed; a note saying so, or None for dpu.bit.
+
+    pynq_dpu copies ``<stem>.xclbin`` to /usr/lib under its own name, but its ``load_model`` always points
+    /etc/vart.conf at /usr/lib/dpu.xclbin (dpu.py@v2.5.0), so a custom bitstream would run with the xclbin of the
+    last dpu.bit. The custom one is copied there (atomically) before the model is loaded.
+    """
+    bitfile = getattr(overlay, "bitfile_name", None)
+    if not bitfile:
+        return None
+    xclbin = pynq_dpu_xclbin(bitfile)
+    if xclbin.name == VART_XCLBIN:
+        return None
+    module = sys.modules.get(type(overlay).__module__)
+    target = Path(getattr(module, "XCL_DST_PATH", XCL_DST_PATH)) / VART_XCLBIN
+    tmp = target.with_name(f".{VART_XCLBIN}.{os.getpid()}.tmp")
+    try:
+        shutil.copyfile(str(xclbin), str(tmp))
+        os.replace(str(tmp), str(target))
+    except OSError as exc:
+        raise ConfigError(f"cannot put {xclbin.name} at {target} ({exc}), where /etc/vart.conf sends VART: run as "
+                          f"root (Jupyter on Kria-PYNQ does), or name the bitstream dpu.bit and its .xclbin "
+                          f"dpu.xclbin in a folder of their own") from exc
+    return (f"custom bitstream {Path(bitfile).name}: its {xclbin.name} copied to {target}, the file /etc/vart.conf "
+            f"names (pynq_dpu always points it there)")
 
 
 def _import_pynq_dpu():

@@ -20,7 +20,10 @@ checkout to the ``superpoint_dpu`` package (the layout pyproject.toml declares) 
 (tests/test_vitis.py checks every one it loads with vermin).
 """
 import argparse
+import contextlib
 import copy
+import os
+import subprocess
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,6 +52,9 @@ from ..runtime.errors import ConfigError, MissingDependencyError, ModelError, Su
 DEFAULT_BOARD = "kv260"
 DEFAULT_VAI = "2.5"
 QUANT_INFO = "quant_info.json"  # what export_quant_config writes into output_dir, and the test pass reads
+FT_PARAM = "param.pth"  # the fast-finetuned parameters the calib pass writes and load_ft_param reads
+DEPLOYABLE = "deployable.pth"  # what QatProcessor.to_deployable writes and deployable_model reads
+STEPS = {"ptq": ("inspect", "calib", "test"), "qat": ("inspect", "train", "deploy")}
 REPORT = "vitis_quantize.json"
 COMPILED_NAME = "superpoint"
 MAX_RELATIVE_DIFFERENCE = 1e-3  # the deployable form against the loaded network, per head
@@ -131,23 +137,70 @@ def import_nndct():
 
 
 def board_target(board: str = DEFAULT_BOARD, vai: str = DEFAULT_VAI) -> str:
-    """The board's DPU fingerprint as vai_q_pytorch's ``target`` takes it ("0x101000016010407" for a KV260, 2.5).
+    """The board's DPU fingerprint as the Inspector (and 3.x's torch_quantizer) takes it ("0x101000016010407" for
+    a KV260, 2.5).
 
-    Lower-case "0x": the Inspector treats a target as a fingerprint only when it starts with "0x",
-    and looks anything else up as a DPU architecture name.
+    Lower-case "0x": the Inspector treats a target as a fingerprint only when it starts with "0x", and looks
+    anything else up as a DPU architecture name (docs/TOOLCHAIN.md, "vai_q_pytorch 2.5: Inspector").
     """
     from ..overlays.boards import get_board
 
     return "0x{:x}".format(get_board(board).expected_fingerprint(vai))
 
 
-def _device(device):
+def dpu_name(board: str = DEFAULT_BOARD) -> str:
+    """The DPU's architecture name, after which the Inspector names its report ("DPUCZDX8G_ISA1_B4096")."""
+    from ..overlays.boards import get_board
+
+    return get_board(board).dpu_label
+
+
+# The parameters of 2.5's torch_quantizer that this file passes (apis.py@v2.5); 3.0 adds ``target``.
+_QUANTIZER_PARAMETERS = ("quant_mode", "module", "input_args", "output_dir", "bitwidth", "device")
+
+
+def quantizer_api(torch_quantizer) -> Tuple[bool, str]:
+    """(passes target, description) for this pytorch_nndct's torch_quantizer; VitisQuantizeError for a signature
+    that is neither 2.5's (no ``target``: the Inspector alone takes the fingerprint) nor 3.x's (``target``)."""
+    import inspect
+
+    parameters = list(inspect.signature(torch_quantizer).parameters)
+    missing = [p for p in _QUANTIZER_PARAMETERS if p not in parameters]
+    if missing:
+        raise VitisQuantizeError("this pytorch_nndct's torch_quantizer takes ({}), without {}; superpoint-dpu "
+                                 "knows the Vitis AI 2.5 and 3.x signatures: use the xilinx/vitis-ai-cpu:{} "
+                                 "image".format(", ".join(parameters), ", ".join(missing), DEFAULT_VAI))
+    if "target" in parameters:
+        return True, "3.x (torch_quantizer takes target: the board's fingerprint is passed)"
+    return False, "2.5 (torch_quantizer without target; the Inspector takes the fingerprint)"
+
+
+@contextlib.contextmanager
+def _vai_step(what: str):
+    """vai_q_pytorch ends the process with exit(1|2) on some errors (base_quantizer.py@v2.5, fakequantizer.py@v2.5):
+    that SystemExit becomes a VitisQuantizeError naming the step, so the report and the message are ours."""
+    try:
+        yield
+    except SystemExit as exc:
+        raise VitisQuantizeError("vai_q_pytorch stopped during {} (exit code {}); its messages above say "
+                                 "why".format(what, exc.code)) from None
+
+
+def _device(device, notes: Optional[List[str]] = None):
+    """The torch device; "cuda" without CUDA becomes the CPU with a note, as vai_q_pytorch itself does
+    (qproc/base.py@v2.5: it also needs $CUDA_HOME), so our inputs and its quantizer agree."""
     import torch
 
     try:
-        return torch.device(device)
+        device = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise ConfigError(f"device {device!r} is not a torch device ({exc}); use 'cpu' or 'cuda'") from None
+    if device.type == "cuda" and not (torch.cuda.is_available() and "CUDA_HOME" in os.environ):
+        if notes is not None:
+            notes.append("CUDA is not available (or $CUDA_HOME is unset), so the CPU is used, as vai_q_pytorch "
+                         "does in that case")
+        device = torch.device("cpu")
+    return device
 
 
 def _batch(images, index: int, device):
@@ -171,8 +224,10 @@ def _calibrate_passes(model, images, device, progress: bool) -> None:
         _forward_all(model, images, device, progress, "vai_q_pytorch calibration")
 
 
-def inspect_model(model, example, target: str, output_dir, device="cpu", image_format: Optional[str] = None) -> Path:
-    """Run vai_q_pytorch's Inspector for ``target`` on ``model``; its report goes to ``output_dir``."""
+def inspect_model(model, example, target: str, output_dir, device="cpu", image_format: Optional[str] = None,
+                  board: str = DEFAULT_BOARD) -> Path:
+    """Run vai_q_pytorch's Inspector for ``target`` on ``model``; returns its report,
+    ``output_dir/inspect_<DPU name>.txt``."""
     if image_format not in (None, "svg", "png"):
         raise ConfigError(f"image format {image_format!r} is not one the Inspector writes; use svg or png")
     import_nndct()
@@ -180,8 +235,14 @@ def inspect_model(model, example, target: str, output_dir, device="cpu", image_f
 
     output_dir = Path(output_dir)
     drawing = {"image_format": image_format} if image_format else {}
-    Inspector(target).inspect(model, (example,), device=_device(device), output_dir=str(output_dir), **drawing)
-    return output_dir
+    with _vai_step("the Inspector"):
+        Inspector(target).inspect(model, (example,), device=_device(device), output_dir=str(output_dir), **drawing)
+    report = output_dir / "inspect_{}.txt".format(dpu_name(board))
+    if not report.is_file():
+        found = sorted(p.name for p in output_dir.glob("inspect*.txt"))
+        raise VitisQuantizeError(f"the Inspector wrote no {report.name} in {output_dir} (found: "
+                                 f"{', '.join(found) or 'nothing'}); its messages above say why")
+    return report
 
 
 def _xmodel_stat(path: Path):
@@ -203,28 +264,55 @@ def _exported(output_dir: Path, model, before) -> Path:
     return path
 
 
+def _quantizer(quant_mode: str, model, example, output_dir: Path, device, target: str):
+    """torch_quantizer on this docker's API: ``target`` only where it exists (3.x), never a TypeError."""
+    from pytorch_nndct.apis import torch_quantizer
+
+    passes_target, _ = quantizer_api(torch_quantizer)
+    extra = {"target": target} if passes_target else {}
+    with _vai_step(f"torch_quantizer('{quant_mode}')"):
+        return torch_quantizer(quant_mode, model, (example,), output_dir=str(output_dir), bitwidth=8, device=device,
+                               **extra)
+
+
 def calibrate(prepared: Prepared, calibration, output_dir, target: str, device="cpu", fast_finetune: bool = False,
               progress: bool = True) -> Path:
     """The calib pass: forward passes over the calibration set, then export_quant_config; returns its file."""
     import_nndct()
-    from pytorch_nndct.apis import torch_quantizer
-
     device = _device(device)
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     model = prepared.model.to(device)
-    quantizer = torch_quantizer("calib", model, (_batch(calibration.images, 0, device),), output_dir=str(output_dir),
-                                bitwidth=8, device=device, target=target)
+    quantizer = _quantizer("calib", model, _batch(calibration.images, 0, device), output_dir, device, target)
     quant_model = quantizer.quant_model
-    if fast_finetune:
-        quantizer.fast_finetune(_forward_all, (quant_model, calibration.images, device, progress,
-                                               "vai_q_pytorch fast finetune"))
-    _calibrate_passes(quant_model, calibration.images, device, progress)
-    quantizer.export_quant_config()
+    with _vai_step("the calib pass"):
+        if fast_finetune:
+            quantizer.fast_finetune(_forward_all, (quant_model, calibration.images, device, progress,
+                                                   "vai_q_pytorch fast finetune"))
+        _calibrate_passes(quant_model, calibration.images, device, progress)
+        quantizer.export_quant_config()
     config = output_dir / QUANT_INFO
     if not config.is_file():
         raise VitisQuantizeError(f"vai_q_pytorch's export_quant_config wrote no {config}; its messages above say why")
     return config
+
+
+def _check_fast_finetuned(output_dir: Path) -> None:
+    """What load_ft_param needs (fakequantizer.py@v2.5 load_param): param.pth, and quant_info.json saying
+    fast_finetuned; without them it calls exit(2) (or raises KeyError), so refuse first."""
+    import json
+
+    fix = "run the calib step again with --fast-finetune and the same --out"
+    if not (output_dir / FT_PARAM).is_file():
+        raise VitisQuantizeError(f"{output_dir / FT_PARAM} does not exist, and the test pass with --fast-finetune "
+                                 f"loads it: {fix}")
+    try:
+        info = json.loads((output_dir / QUANT_INFO).read_text())
+    except (OSError, ValueError) as exc:
+        raise VitisQuantizeError(f"{output_dir / QUANT_INFO} cannot be read ({exc}): {fix}") from None
+    if not (isinstance(info, dict) and info.get("fast_finetuned") is True):
+        raise VitisQuantizeError(f"{output_dir / QUANT_INFO} does not say fast_finetuned: the calib pass ran without "
+                                 f"fast finetune; {fix}, or run the test step without --fast-finetune")
 
 
 def export(prepared: Prepared, calibration, output_dir, target: str, device="cpu",
@@ -234,21 +322,22 @@ def export(prepared: Prepared, calibration, output_dir, target: str, device="cpu
     if not (output_dir / QUANT_INFO).is_file():
         raise VitisQuantizeError(f"{output_dir / QUANT_INFO} does not exist: the test pass needs the calib pass's "
                                  "result; run the calib step first with the same --out")
+    if fast_finetune:
+        _check_fast_finetuned(output_dir)
     import_nndct()
-    from pytorch_nndct.apis import torch_quantizer
     import torch
 
     device = _device(device)
     model = prepared.model.to(device)
     example = _batch(calibration.images, 0, device)
-    quantizer = torch_quantizer("test", model, (example,), output_dir=str(output_dir), bitwidth=8, device=device,
-                                target=target)
-    if fast_finetune:
-        quantizer.load_ft_param()
-    with torch.no_grad():
-        quantizer.quant_model(example)
+    quantizer = _quantizer("test", model, example, output_dir, device, target)
     before = _xmodel_stat(output_dir / f"{type(model).__name__}_int.xmodel")
-    quantizer.export_xmodel(output_dir=str(output_dir), deploy_check=False)
+    with _vai_step("the test pass"):
+        if fast_finetune:
+            quantizer.load_ft_param()
+        with torch.no_grad():
+            quantizer.quant_model(example)
+        quantizer.export_xmodel(output_dir=str(output_dir), deploy_check=False)
     return _exported(output_dir, model, before)
 
 
@@ -293,35 +382,52 @@ def distill(student, teacher, images, epochs: int = 1, lr: float = 1e-5, device=
     return losses
 
 
-def qat(prepared: Prepared, calibration, output_dir, train: Optional[TrainHook] = None, epochs: int = 1,
-        lr: float = 1e-5, device="cpu", progress: bool = True) -> Tuple[Path, List[float]]:
-    """QatProcessor flow; ``train(trainable, teacher, calibration)`` returns the trained model (default: distill).
-
-    Returns the written xmodel and the hook's losses (the default hook's mean loss per epoch, else []).
-    """
+def _qat_processor(prepared: Prepared, calibration, device):
+    """QatProcessor on the deployable form; ``inputs`` is one tensor, not a tuple: deployable_model calls
+    ``self._inputs.to(device)`` (quant_aware_training.py@v2.5), as Xilinx's resnet18_qat.py passes it."""
     nndct = import_nndct()
-    import torch
+    model = prepared.model.to(device)
+    with _vai_step("QatProcessor"):
+        return model, nndct.QatProcessor(model, _batch(calibration.images, 0, device), bitwidth=8, device=device)
 
+
+def qat_train(prepared: Prepared, calibration, output_dir, train: Optional[TrainHook] = None, epochs: int = 1,
+              lr: float = 1e-5, device="cpu", progress: bool = True) -> List[float]:
+    """The train step: trainable_model, ``train(trainable, teacher, calibration)`` (default: distill), and
+    to_deployable, which writes ``deployable.pth``; returns the default hook's mean loss per epoch (else [])."""
     device = _device(device)
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     teacher = copy.deepcopy(prepared.model)
-    model = prepared.model.to(device)
-    processor = nndct.QatProcessor(model, (_batch(calibration.images, 0, device),), bitwidth=8, device=device)
-    trainable = processor.trainable_model()
+    _, processor = _qat_processor(prepared, calibration, device)
     losses: List[float] = []
-    if train is None:
-        losses = distill(trainable, teacher, calibration.images, epochs, lr, device, progress=progress)
-        trained = trainable
-    else:
-        trained = train(trainable, teacher, calibration)
-    processor.to_deployable(trained, str(output_dir))
-    deployable_model = processor.deployable_model(str(output_dir), used_for_xmodel=True)
-    with torch.no_grad():
-        deployable_model(_batch(calibration.images, 0, torch.device("cpu")))
+    with _vai_step("the QAT train step"):
+        trainable = processor.trainable_model()
+        if train is None:
+            losses = distill(trainable, teacher, calibration.images, epochs, lr, device, progress=progress)
+            trained = trainable
+        else:
+            trained = train(trainable, teacher, calibration)
+        processor.to_deployable(trained, str(output_dir))
+    return losses
+
+
+def qat_deploy(prepared: Prepared, calibration, output_dir, device="cpu") -> Path:
+    """The deploy step: deployable_model(dir, used_for_xmodel=True), one CPU forward (batch 1), export_xmodel."""
+    import torch
+
+    output_dir = Path(output_dir)
+    if not (output_dir / DEPLOYABLE).is_file():
+        raise VitisQuantizeError(f"{output_dir / DEPLOYABLE} does not exist: the deploy step needs the train "
+                                 "step's result; run the train step first with the same --out")
+    model, processor = _qat_processor(prepared, calibration, _device(device))
     before = _xmodel_stat(output_dir / f"{type(model).__name__}_int.xmodel")
-    processor.export_xmodel(str(output_dir), deploy_check=False)
-    return _exported(output_dir, model, before), losses
+    with _vai_step("the QAT deploy step"):
+        deployable_model = processor.deployable_model(str(output_dir), used_for_xmodel=True)
+        with torch.no_grad():
+            deployable_model(_batch(calibration.images, 0, torch.device("cpu")))
+        processor.export_xmodel(str(output_dir), deploy_check=False)
+    return _exported(output_dir, model, before)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -350,10 +456,24 @@ class VitisReport:
     xmodel: Optional[str] = None
     xmodel_summary: Dict[str, object] = field(default_factory=dict)
     compile_command: List[str] = field(default_factory=list)
-    inspect_dir: Optional[str] = None
+    inspect_report: Optional[str] = None
+    quantizer_api: str = ""
+    device: str = "cpu"
+    notes: List[str] = field(default_factory=list)
 
     def to_dict(self) -> Dict[str, object]:
         return asdict(self)
+
+
+def _earlier_steps(output_dir: Path, mode: str) -> Dict[str, object]:
+    """What earlier steps of the same run (``mode``, ``output_dir``) recorded in its report, else {}."""
+    import json
+
+    try:
+        saved = json.loads((output_dir / REPORT).read_text())
+    except (OSError, ValueError):
+        return {}
+    return saved if isinstance(saved, dict) and saved.get("mode") == mode else {}
 
 
 def _vai_c():
@@ -396,43 +516,51 @@ def run(mode: str, images: Sequence, height: int, width: int, output_dir, weight
     """Quantise the deployable form of ``weights`` with vai_q_pytorch (``mode`` "ptq" or "qat") on the calibration
     images, check the written ``*_int.xmodel`` and write the report (REPORT, atomically) next to it.
 
-    ``step`` (PTQ only): "all", or "calib" / "test" to run the two passes in separate processes, as Xilinx's
-    examples do; both need the same ``output_dir``.
+    ``step`` is one of STEPS[mode] (PTQ: inspect, calib, test; QAT: inspect, train, deploy), or "all" for every
+    step in this process. The command line runs each step in a process of its own, as Xilinx's examples do;
+    the steps of one run share ``output_dir``, and the report lists every step done there.
     """
     from ..runtime.io import write_json_atomic
     from .calibration import load_calibration_set
 
-    if mode not in ("ptq", "qat"):
+    if mode not in STEPS:
         raise ConfigError(f"mode {mode!r} is not 'ptq' or 'qat'")
-    if step not in ("all", "calib", "test") or (mode == "qat" and step != "all"):
-        raise ConfigError(f"step {step!r} is not one of all, calib, test (PTQ) or all (QAT)")
+    if step != "all" and step not in STEPS[mode]:
+        raise ConfigError(f"step {step!r} is not one of all, {', '.join(STEPS[mode])} ({mode.upper()})")
+    steps = [s for s in STEPS[mode] if (step == "all" and (inspect or s != "inspect")) or s == step]
     _check_size(height, width)
     target = board_target(board, vai)
-    import_nndct()
+    nndct = import_nndct()
     output_dir = Path(output_dir)
+    notes: List[str] = []
+    torch_device = _device(device, notes)
+    _, api = quantizer_api(nndct.apis.torch_quantizer)
     calibration = load_calibration_set(images, height, width, num_images=num_images, seed=seed, exclude=exclude,
                                        progress=progress)
     prepared = prepare(weights, equalization, probe=calibration.images[0])
+    earlier = _earlier_steps(output_dir, mode) if step not in ("all", "inspect") else {}
     report = VitisReport(mode, str(output_dir), height, width, board, vai, target, prepared.weights, equalization,
-                         prepared.max_relative_difference, calibration.paths, calibration.skipped, [],
-                         fast_finetune=fast_finetune)
-    if inspect and step in ("all", "calib"):
-        example = _batch(calibration.images, 0, _device(device))
-        report.inspect_dir = str(inspect_model(prepared.model, example, target, output_dir / "inspect", device,
-                                               image_format))
-        report.steps.append("inspect")
+                         prepared.max_relative_difference, calibration.paths, calibration.skipped,
+                         [s for s in earlier.get("steps", []) if s not in steps],
+                         fast_finetune=fast_finetune or bool(earlier.get("fast_finetune")),
+                         qat_losses=list(earlier.get("qat_losses", [])), inspect_report=earlier.get("inspect_report"),
+                         quantizer_api=api, device=torch_device.type, notes=notes)
     xmodel = None
-    if mode == "qat":
-        xmodel, report.qat_losses = qat(prepared, calibration, output_dir, epochs=epochs, lr=lr, device=device,
-                                        progress=progress)
-        report.steps.append("qat")
-    else:
-        if step in ("all", "calib"):
-            calibrate(prepared, calibration, output_dir, target, device, fast_finetune, progress)
-            report.steps.append("calib")
-        if step in ("all", "test"):
-            xmodel = export(prepared, calibration, output_dir, target, device, fast_finetune)
-            report.steps.append("test")
+    for name in steps:
+        if name == "inspect":
+            example = _batch(calibration.images, 0, torch_device)
+            report.inspect_report = str(inspect_model(prepared.model, example, target, output_dir / "inspect",
+                                                      torch_device, image_format, board))
+        elif name == "calib":
+            calibrate(prepared, calibration, output_dir, target, torch_device, fast_finetune, progress)
+        elif name == "test":
+            xmodel = export(prepared, calibration, output_dir, target, torch_device, fast_finetune)
+        elif name == "train":
+            report.qat_losses = qat_train(prepared, calibration, output_dir, epochs=epochs, lr=lr,
+                                          device=torch_device, progress=progress)
+        else:
+            xmodel = qat_deploy(prepared, calibration, output_dir, torch_device)
+        report.steps.append(name)
     if xmodel is not None:
         report.xmodel = str(xmodel)
         report.xmodel_summary = summarise_xmodel(xmodel)
@@ -448,11 +576,15 @@ def format_report(report: VitisReport) -> str:
              f"{report.width} for {report.board} (Vitis AI {report.vitis_ai}, target {report.target}) on "
              f"{len(report.calibration_images)} calibration images"
              + (f", {len(report.skipped_images)} skipped" if report.skipped_images else "")]
-    if report.inspect_dir:
-        lines.append(f"Inspector report: {report.inspect_dir}")
-    if report.xmodel is None:
-        lines.append(f"calibration written to {Path(report.output_dir) / QUANT_INFO}; run the test step next")
-    else:
+    lines += [f"note: {note}" for note in report.notes]
+    if report.inspect_report:
+        lines.append(f"Inspector report: {report.inspect_report}")
+    last = report.steps[-1] if report.steps else ""
+    if report.xmodel is None and last in ("calib", "train"):
+        written = QUANT_INFO if last == "calib" else DEPLOYABLE
+        following = "test" if last == "calib" else "deploy"
+        lines.append(f"{last} step written to {Path(report.output_dir) / written}; run the {following} step next")
+    elif report.xmodel is not None:
         summary = report.xmodel_summary
         lines.append(f"wrote {report.xmodel}: {summary['ops']} ops, {summary['fix_ops']} fix ops")
         for kind in ("inputs", "outputs"):
@@ -496,22 +628,52 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--no-equalization", action="store_true", help="skip the deployable form's equalisation")
         p.add_argument("--no-inspect", action="store_true", help="do not run the Inspector first")
         p.add_argument("--image-format", choices=("svg", "png"), help="also draw the Inspector's graph")
+        p.add_argument("--step", choices=("all",) + STEPS[mode], default="all",
+                       help=f"one step ({', '.join(STEPS[mode])}, in that order, with the same --out), or all of "
+                            "them, each in a process of its own (default: all)")
         if mode == "ptq":
             p.add_argument("--fast-finetune", action="store_true", help="AdaQuant fast finetune in the calib pass")
-            p.add_argument("--step", choices=("all", "calib", "test"), default="all",
-                           help="run both passes (all), or one per process (calib, then test)")
         else:
             p.add_argument("--epochs", type=int, default=1, help="QAT epochs over the calibration images")
             p.add_argument("--lr", type=float, default=1e-5, help="QAT learning rate (Adam)")
     return parser
 
 
+def _step_command(argv: List[str], step: str) -> List[str]:
+    """This script (or module) with ``argv`` and ``--step step``, for a child process."""
+    interpreter = [sys.executable] + (["-S"] if sys.flags.no_site else [])
+    here = Path(__file__).resolve()
+    in_checkout = (here.parents[1] / "superpoint_dpu" / "__init__.py").is_file()
+    entry = [str(here)] if in_checkout else ["-m", "superpoint_dpu.quantize.vitis"]
+    return interpreter + entry + argv + ["--step", step]
+
+
+def _run_steps(args, argv: List[str]) -> int:
+    """--step all: every step in a process of its own, as Xilinx's examples run inspect, calib and test
+    (vai_q_pytorch keeps one quantizer per process in its GLOBAL_MAP; docs/TOOLCHAIN.md)."""
+    steps = [s for s in STEPS[args.mode] if not (s == "inspect" and args.no_inspect)]
+    for step in steps:
+        print(f"== {args.mode} step {step} (a process of its own) ==", flush=True)
+        code = subprocess.call(_step_command(argv, step))
+        if code != 0:
+            print(f"vitis.py: error: the {step} step failed (exit code {code}); its messages are above. Fix that "
+                  f"and run it again with --step {step}, then the steps after it", file=sys.stderr)
+            return code
+    return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
+        if args.step == "all":  # what every step needs, checked once before the first process starts
+            _check_size(*args.size)
+            board_target(args.board, args.vai)
+            import_nndct()
+            return _run_steps(args, argv)
         report = run(args.mode, args.images, args.size[0], args.size[1], args.out, weights=args.weights,
                      board=args.board, vai=args.vai, num_images=args.num_images, seed=args.seed, exclude=args.exclude,
-                     step=getattr(args, "step", "all"), fast_finetune=getattr(args, "fast_finetune", False),
+                     step=args.step, fast_finetune=getattr(args, "fast_finetune", False),
                      inspect=not args.no_inspect, image_format=args.image_format, epochs=getattr(args, "epochs", 1),
                      lr=getattr(args, "lr", 1e-5), equalization=not args.no_equalization, device=args.device)
     except SuperPointDpuError as exc:

@@ -1,13 +1,17 @@
 """DpuBackend: a compiled SuperPoint xmodel on the board's DPU, through pynq_dpu and VART.
 
-Everything that can make VART abort the process is checked in Python first (docs/VITIS_AI_NOTES.md): the file is
-read with our own xmodel reader and judged against the board's overlay (fingerprint, exactly one DPU subgraph, the
-SuperPoint shapes) before ``load_model`` ever sees it. Buffers are int8, C-contiguous, of the exact tensor shapes,
+Everything that can make VART abort the process is checked in Python first (docs/TOOLCHAIN.md, "xir and VART on
+the board"): the file is read with our own xmodel reader and judged against the board's overlay (fingerprint,
+exactly one DPU subgraph, the SuperPoint shapes) before ``load_model`` ever sees it, because VART checks the
+fingerprint only when the first frame runs, and then aborts. Tensor attributes are read only after ``has_attr``
+(``get_attr`` of a missing key aborts too). Buffers are int8, C-contiguous, of the exact tensor shapes,
 allocated once per runner; the input is quantised on the host (half up, saturated), because VART's float32 path
 truncates without saturation. Outputs come in tensor-name order, so semi and desc are told apart by channel count.
 
-``threads`` creates one runner per thread (the edge runner's ``execute_async`` is synchronous and releases the
-GIL, so concurrency needs threads). For softmax placement ``dpu``, the trailing CPU subgraph of a model-zoo style
+A VART runner keeps a raw pointer into its xir.Graph, so the backend holds the Graph of its runners for as long
+as it lives (``overlay.graph`` is replaced by the next ``load_model``). ``threads`` creates one runner per thread:
+the edge runner's ``execute_async`` is synchronous and releases the GIL, and two calls on one runner abort, so
+each runner serves one call at a time. For softmax placement ``dpu``, the trailing CPU subgraph of a model-zoo style
 xmodel (fix2float -> softmax -> float2fix) is run on the PS exactly as its attributes say, because pynq_dpu drops
 CPU subgraphs; ``notes`` says what ran where.
 
@@ -114,15 +118,24 @@ def check_deployable(path: PathLike, board: Optional[str] = None, vitis_ai: Opti
     return xmodel, verdict
 
 
-def _dpu_subgraph(path: Path):
-    """The one DPU subgraph of ``path`` as an xir.Subgraph, the way pynq_dpu finds it."""
-    xir = require("xir", "board")
-    root = xir.Graph.deserialize(str(path)).get_root_subgraph()
+def _dpu_subgraph(graph, name: str):
+    """The one DPU subgraph of the xir.Graph ``graph``, the way pynq_dpu finds it; the caller keeps ``graph``."""
+    root = graph.get_root_subgraph()
     children = [] if root.is_leaf else root.toposort_child_subgraph()
     dpus = [c for c in children if c.has_attr("device") and c.get_attr("device").upper() == "DPU"]
     if len(dpus) != 1:
-        raise BackendError(f"xir finds {len(dpus)} DPU subgraphs in {path.name}, expected 1")
+        raise BackendError(f"xir finds {len(dpus)} DPU subgraphs in {name}, expected 1")
     return dpus[0]
+
+
+def _fix_point(tensor, role: str) -> int:
+    """A VART tensor's fix_point, asking has_attr first: get_attr of a missing key aborts the process."""
+    has = getattr(tensor, "has_attr", None)
+    fix_point = tensor.get_attr("fix_point") if has is not None and has("fix_point") else None
+    if not isinstance(fix_point, int):
+        raise BackendError(f"VART tensor {tensor.name!r} ({role}) has no fix_point attribute; the xmodel was not "
+                           "compiled by vai_c_xir for a DPU (compile the *_int.xmodel with `superpoint-dpu compile`)")
+    return fix_point
 
 
 @dataclass
@@ -151,10 +164,14 @@ class DpuBackend:
         self.model_path = Path(model)
         xmodel, verdict = check_deployable(self.model_path, board, vitis_ai)
         self.board = verdict.board
-        if overlay is None:
-            from ..overlays.boards import load_overlay
+        from ..overlays.boards import load_overlay, xclbin_for_vart
 
+        self.notes: List[str] = []
+        if overlay is None:
             overlay = load_overlay(self.board, bitstream)
+        note = xclbin_for_vart(overlay)
+        if note:
+            self.notes.append(note)
         try:
             overlay.load_model(str(self.model_path))
         except AssertionError as exc:
@@ -163,10 +180,13 @@ class DpuBackend:
         except (RuntimeError, OSError, ValueError) as exc:
             raise BackendError(f"pynq_dpu could not load {self.model_path.name}: {exc}") from exc
         self.overlay = overlay
+        self._graph = getattr(overlay, "graph", None)  # the runners point into it: keep it as long as they live
+        if self._graph is None:
+            self._graph = require("xir", "board").Graph.deserialize(str(self.model_path))
         runners = [overlay.runner]
         if threads > 1:
             vart = require("vart", "board")
-            subgraph = _dpu_subgraph(self.model_path)
+            subgraph = _dpu_subgraph(self._graph, self.model_path.name)
             runners += [vart.Runner.create_runner(subgraph, "run") for _ in range(threads - 1)]
         self._slots: "queue.Queue[_Slot]" = queue.Queue()
         for runner in runners:
@@ -174,8 +194,8 @@ class DpuBackend:
         self.threads = threads
         self.input, self.outputs = self._describe(runners[0])
         self.fixed_size = tuple(self.input.shape[1:3])
-        self.notes = [f"{self.model_path.name}: one DPU subgraph, fingerprint checked against the {self.board} "
-                      f"overlay; {threads} runner(s)"]
+        self.notes.insert(0, f"{self.model_path.name}: one DPU subgraph, fingerprint checked against the "
+                             f"{self.board} overlay; {threads} runner(s)")
         self.softmax_in_model = softmax_in_model
         self._softmax = None
         if softmax_in_model:
@@ -187,10 +207,7 @@ class DpuBackend:
 
     @staticmethod
     def _tensor_info(tensor, role: str) -> TensorInfo:
-        fix_point = tensor.get_attr("fix_point")
-        if not isinstance(fix_point, int):
-            raise BackendError(f"VART tensor {tensor.name!r} ({role}) has no integer fix_point attribute")
-        return TensorInfo(tensor.name, tuple(int(d) for d in tensor.dims), "int8", fix_point)
+        return TensorInfo(tensor.name, tuple(int(d) for d in tensor.dims), "int8", _fix_point(tensor, role))
 
     def _slot(self, runner, verdict) -> _Slot:
         ins, outs = runner.get_input_tensors(), runner.get_output_tensors()
@@ -207,10 +224,10 @@ class DpuBackend:
         expected = {"input": verdict.input, "semi": verdict.semi, "desc": verdict.desc}
         for role, tensor in [("input", ins[0])] + list(zip(roles, outs)):
             want = expected[role]
-            if list(tensor.dims) != list(want.shape) or tensor.get_attr("fix_point") != want.fix_point:
+            fix_point = _fix_point(tensor, role)
+            if list(tensor.dims) != list(want.shape) or fix_point != want.fix_point:
                 raise BackendError(f"VART's {role} tensor {tensor.name!r} is {list(tensor.dims)} fix_point "
-                                   f"{tensor.get_attr('fix_point')}, but the xmodel says {list(want.shape)} fix_point "
-                                   f"{want.fix_point}")
+                                   f"{fix_point}, but the xmodel says {list(want.shape)} fix_point {want.fix_point}")
         inputs = [np.zeros(tuple(ins[0].dims), np.int8, order="C")]
         outputs = [np.zeros(tuple(t.dims), np.int8, order="C") for t in outs]
         return _Slot(runner, inputs, outputs, roles)
@@ -227,10 +244,9 @@ class DpuBackend:
         slot = self._slots.get()
         try:
             np.copyto(slot.inputs[0], x)
-            job = slot.runner.execute_async(slot.inputs, slot.outputs)
-            status = job[1] if isinstance(job, tuple) and len(job) == 2 else None
-            if status not in (0, None):
-                raise BackendError(f"the DPU runner returned status {status} for job {job[0]}")
+            job = slot.runner.execute_async(slot.inputs, slot.outputs)  # the edge runner: always (1, 0)
+            if job[1] != 0:
+                raise BackendError(f"the DPU runner returned status {job[1]} for job {job[0]}")
             slot.runner.wait(job)
             out = {role: buf.copy() for role, buf in zip(slot.roles, slot.outputs)}
         finally:

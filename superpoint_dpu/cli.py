@@ -311,6 +311,27 @@ def cmd_inspect(args) -> int:
     return 0 if verdict is None or verdict.ok else 1
 
 
+def cmd_board_check(args) -> int:
+    from .evaluation.board_check import (compare_recording, default_xmodel, format_board_check, format_diffs,
+                                         run_board_check)
+    from .runtime.io import write_json_atomic
+
+    if args.compare is not None:
+        if args.int8 is None:
+            raise SuperPointDpuError("--compare needs --int8 MODEL_int8.onnx, the INT8 model the xmodel was made from")
+        diffs = compare_recording(args.compare, args.int8)
+        print(f"{args.compare} (recorded on the board) against the emulation of {args.int8}:")
+        print("\n".join(format_diffs(diffs)))
+        return 0 if all(d.identical for d in diffs) else 1
+    result = run_board_check(args.xmodel or default_xmodel(), args.board, args.bitstream, args.frames,
+                             args.max_frames, args.threads, args.int8, args.record, args.rounds, args.min_pass_s)
+    print(format_board_check(result))
+    path = write_json_atomic(args.json or Path(f"board_check_{result.board}.json"), result.to_dict())
+    print(f"report written to {path}: send it back with the recording {result.recording}")
+    exact = all(d.identical for d in result.comparison)
+    return 0 if result.threaded_identical and exact else 1
+
+
 def cmd_compile(args) -> int:
     from .compile.vai_c import compile_xmodel, format_command
 
@@ -441,6 +462,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vai", help="the Vitis AI version of the board's overlay (default: 2.5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("board-check", help="acceptance run on the board: pre-checks, one and several runners, raw "
+                                          "outputs recorded, bit-exactness against the emulation, Tables II/III")
+    p.add_argument("--xmodel", type=Path, help="the compiled xmodel (default: $SUPERPOINT_DPU_XMODEL, else "
+                                               "./superpoint_kv260.xmodel)")
+    p.add_argument("--board", help="the board (default: detected)")
+    p.add_argument("--bitstream", type=Path, help="a custom DPU bitstream (default: pynq_dpu's dpu.bit)")
+    p.add_argument("--frames", type=Path, nargs="+", help="folder(s) of consecutive frames (default: the bundled "
+                                                         "TUM fr2/desk frames)")
+    p.add_argument("--max-frames", type=int, default=8, help="frames to run (default 8)")
+    p.add_argument("--threads", type=int, default=2, help="runners for the several-runner pass, one thread each "
+                                                          "(default 2)")
+    p.add_argument("--rounds", type=int, default=3, help="timing rounds per placement (default 3)")
+    p.add_argument("--min-pass-s", type=float, default=2.0, help="shortest timed pass in seconds (default 2)")
+    p.add_argument("--int8", type=Path, help="the INT8 QDQ model with the xmodel's fix points: compare the DPU's "
+                                             "outputs with its emulation byte for byte (needs onnxruntime)")
+    p.add_argument("--record", type=Path, help="where the raw int8 outputs go (default: board_check_BOARD.npz)")
+    p.add_argument("--json", type=Path, help="where the report goes (default: board_check_BOARD.json)")
+    p.add_argument("--compare", type=Path, metavar="RECORDING", help="on a PC: compare a recording made on the "
+                                                                      "board with --int8's emulation, then stop")
+    p.set_defaults(func=cmd_board_check)
 
     p = sub.add_parser("compile", help="compile a quantised *_int.xmodel with vai_c_xir for a board, then check it")
     p.add_argument("--xmodel", type=Path, required=True, help="the quantised, not yet compiled *_int.xmodel")

@@ -1,9 +1,12 @@
-"""Shared fixtures: the real default weights, real images, and real network outputs (computed once)."""
+"""Shared fixtures: the real default weights, real images, real network outputs (computed once), and the fake
+board (tests/fakes: pynq_dpu, vart and xir built from the real sources, docs/TOOLCHAIN.md)."""
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+FAKES = Path(__file__).parent / "fakes"
 DATA = Path(__file__).parent / "data"
 BOAT = DATA / "boat_gf"
 TUM = sorted((DATA / "tum_fr2_desk").glob("*.png"))
@@ -70,3 +73,26 @@ def heavy_imports(modules, heavy) -> list:
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return [m for m in proc.stdout.strip().split(",") if m]
+
+
+@pytest.fixture
+def fakes(monkeypatch, tmp_path):
+    """The fake board modules on sys.path, a bitstream + .xclbin, board kv260, the board's /usr/lib and
+    /etc/vart.conf under tmp_path/board; the modules are dropped afterwards."""
+    monkeypatch.syspath_prepend(str(FAKES))
+    for name in ("pynq_dpu", "vart", "xir"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    monkeypatch.setenv("FAKE_BOARD_ROOT", str(tmp_path / "board"))
+    for name in ("dpu.bit", "dpu.xclbin"):
+        (tmp_path / name).write_bytes(b"")
+    monkeypatch.setenv("SUPERPOINT_DPU_BITSTREAM", str(tmp_path / "dpu.bit"))
+    monkeypatch.setenv("SUPERPOINT_DPU_BOARD", "kv260")
+    import pynq_dpu
+    import vart
+
+    vart.created.clear()
+    vart.dtypes_seen.clear()
+    pynq_dpu.loaded.clear()
+    yield pynq_dpu, vart
+    for name in ("pynq_dpu", "vart", "xir"):
+        sys.modules.pop(name, None)

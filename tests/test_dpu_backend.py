@@ -1,4 +1,5 @@
-"""DpuBackend on fake pynq_dpu / vart / xir modules (tests/fakes) that behave as docs/VITIS_AI_NOTES.md says."""
+"""DpuBackend on fake pynq_dpu / vart / xir modules (tests/fakes), built from the real sources (docs/TOOLCHAIN.md)."""
+import gc
 import sys
 import threading
 from pathlib import Path
@@ -14,29 +15,7 @@ from superpoint_dpu.runtime.pipeline import SuperPoint
 from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess
 from xmodel_factory import FP_30, write_superpoint_xmodel
 
-FAKES = Path(__file__).parent / "fakes"
 H, W = INT8_SIZE
-
-
-@pytest.fixture
-def fakes(monkeypatch, tmp_path):
-    """The fake board modules on sys.path, a bitstream + .xclbin, board kv260; modules dropped afterwards."""
-    monkeypatch.syspath_prepend(str(FAKES))
-    for name in ("pynq_dpu", "vart", "xir"):
-        monkeypatch.delitem(sys.modules, name, raising=False)
-    for name in ("dpu.bit", "dpu.xclbin"):
-        (tmp_path / name).write_bytes(b"")
-    monkeypatch.setenv("SUPERPOINT_DPU_BITSTREAM", str(tmp_path / "dpu.bit"))
-    monkeypatch.setenv("SUPERPOINT_DPU_BOARD", "kv260")
-    import pynq_dpu
-    import vart
-
-    vart.created.clear()
-    vart.dtypes_seen.clear()
-    pynq_dpu.loaded.clear()
-    yield pynq_dpu, vart
-    for name in ("pynq_dpu", "vart", "xir"):
-        sys.modules.pop(name, None)
 
 
 @pytest.fixture
@@ -118,6 +97,8 @@ def test_dpu_softmax_follows_the_xmodel_and_says_what_ran(fakes, emulation, tmp_
 
 
 def test_wrong_fingerprint_is_refused_before_vart_sees_it(fakes, emulation, tmp_path):
+    """VART checks the fingerprint when the first job runs (dpu_runner_base_imp.cpp@v2.5), after a load_model
+    that succeeded: on a board the first frame kills the kernel. We refuse before load_model."""
     from superpoint_dpu.runtime.dpu import DpuBackend
 
     pynq_dpu, vart = fakes
@@ -125,8 +106,130 @@ def test_wrong_fingerprint_is_refused_before_vart_sees_it(fakes, emulation, tmp_
     with pytest.raises(XModelError, match=r"0x101000056010407.*Vitis AI 3\.0/3\.5.*abort"):
         DpuBackend(path)
     assert pynq_dpu.loaded == [] and vart.created == []
-    with pytest.raises(vart.FakeAbort, match="CHECK fingerprint fail"):  # what the check prevents
-        pynq_dpu.DpuOverlay(str(tmp_path / "dpu.bit")).load_model(str(path))
+    overlay = pynq_dpu.DpuOverlay(str(tmp_path / "dpu.bit"))
+    overlay.load_model(str(path))  # what the check prevents: this succeeds ...
+    runner = overlay.runner
+    ins = [np.zeros(t.dims, np.int8) for t in runner.get_input_tensors()]
+    outs = [np.zeros(t.dims, np.int8) for t in runner.get_output_tensors()]
+    with pytest.raises(vart.FakeAbort, match="fingerprint check failure"):  # ... and the first frame aborts
+        runner.execute_async(ins, outs)
+
+
+def test_extra_runners_keep_their_graph_alive(fakes, emulation, tmp_path):
+    """A runner keeps a raw pointer to its subgraph (dpu_kernel.cpp@v2.5): the xir.Graph must outlive it."""
+    from superpoint_dpu.runtime.dpu import DpuBackend
+
+    _, vart = fakes
+    _dpu_runs(vart, emulation)
+    dpu = DpuBackend(_xmodel(tmp_path, emulation), threads=2)
+    gc.collect()
+    x = _x(emulation)
+    for _ in range(3):  # the slots come round: both runners run
+        np.testing.assert_array_equal(dpu.run(x)["semi"], emulation.run(x)["semi"])
+    assert [r.calls for r in vart.created] == [2, 1] or sorted(r.calls for r in vart.created) == [1, 2]
+
+
+def test_a_second_model_on_the_same_overlay_leaves_the_first_running(fakes, emulation, tmp_path):
+    """load_model replaces overlay.graph; the first backend holds its own Graph, so its runners stay valid."""
+    from superpoint_dpu.runtime.dpu import DpuBackend
+
+    pynq_dpu, vart = fakes
+    _dpu_runs(vart, emulation)
+    overlay = pynq_dpu.DpuOverlay(str(tmp_path / "dpu.bit"))
+    first = DpuBackend(_xmodel(tmp_path, emulation), overlay=overlay)
+    other = tmp_path / "other"
+    other.mkdir()
+    second = DpuBackend(_xmodel(other, emulation), overlay=overlay)
+    gc.collect()
+    x = _x(emulation)
+    np.testing.assert_array_equal(first.run(x)["desc"], second.run(x)["desc"])
+
+
+def test_a_tensor_without_fix_point_is_an_error_not_an_abort(fakes, emulation, tmp_path, monkeypatch):
+    """get_attr of a missing key is a fatal abort (tensor_imp.cpp@v2.5): the backend asks has_attr first."""
+    from superpoint_dpu.runtime.dpu import DpuBackend
+
+    _, vart = fakes
+    original = vart.Runner.get_output_tensors
+
+    def without_fix_point(self):
+        tensors = original(self)
+        tensors[0]._attrs.pop("fix_point", None)
+        return tensors
+
+    monkeypatch.setattr(vart.Runner, "get_output_tensors", without_fix_point)
+    with pytest.raises(BackendError, match="no fix_point attribute"):
+        DpuBackend(_xmodel(tmp_path, emulation))
+
+
+def test_one_runner_is_never_entered_twice(fakes, emulation, tmp_path):
+    """Two execute_async on one runner abort (dpu_runner_ddr.cpp@v2.5 CHECK(my_input_.empty())); jobs are (1, 0)."""
+    from superpoint_dpu.runtime.dpu import DpuBackend
+
+    pynq_dpu, vart = fakes
+    overlay = pynq_dpu.DpuOverlay(str(tmp_path / "dpu.bit"))
+    overlay.load_model(str(_xmodel(tmp_path, emulation)))
+    runner = overlay.runner
+    ins = [np.zeros(t.dims, np.int8) for t in runner.get_input_tensors()]
+    outs = [np.zeros(t.dims, np.int8) for t in runner.get_output_tensors()]
+    assert runner.execute_async(ins, outs) == (1, 0) == runner.execute_async(ins, outs)
+    runner._busy.acquire()  # a job in flight
+    with pytest.raises(vart.FakeAbort, match="my_input_.empty"):
+        runner.execute_async(ins, outs)
+    runner._busy.release()
+    dpu = DpuBackend(_xmodel(tmp_path, emulation), overlay=overlay)
+    x = _x(emulation)
+    errors = []
+
+    def work():
+        try:
+            dpu.run(x)
+        except BaseException as exc:  # a FakeAbort would be a dead process on the board
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+
+
+def test_a_custom_bitstream_runs_with_its_own_xclbin(fakes, emulation, tmp_path, monkeypatch):
+    """pynq_dpu copies my_dpu.xclbin to /usr/lib/my_dpu.xclbin, but /etc/vart.conf always names
+    /usr/lib/dpu.xclbin (dpu.py@v2.5.0): the backend puts the custom one there before load_model."""
+    from superpoint_dpu.runtime.dpu import DpuBackend
+
+    pynq_dpu, vart = fakes
+    _dpu_runs(vart, emulation)
+    custom = tmp_path / "custom"
+    custom.mkdir()
+    (custom / "my_dpu.bit").write_bytes(b"custom bitstream")
+    (custom / "my_dpu.xclbin").write_bytes(b"custom xclbin")
+    Path(pynq_dpu.XCL_DST_PATH, "dpu.xclbin").write_bytes(b"the xclbin of the last dpu.bit")
+    monkeypatch.setenv("SUPERPOINT_DPU_BITSTREAM", str(custom / "my_dpu.bit"))
+    dpu = DpuBackend(_xmodel(tmp_path, emulation))
+    x = _x(emulation)
+    np.testing.assert_array_equal(dpu.run(x)["semi"], emulation.run(x)["semi"])
+    assert Path(pynq_dpu.XCL_DST_PATH, "dpu.xclbin").read_bytes() == b"custom xclbin"
+    assert any("my_dpu.xclbin" in note and "/etc/vart.conf" in note for note in dpu.notes)
+
+
+def test_the_fake_overlay_follows_dpu_py(fakes, tmp_path, monkeypatch):
+    pynq_dpu, _ = fakes
+    with pytest.raises(FileNotFoundError, match="Cannot find"):
+        pynq_dpu.DpuOverlay(str(tmp_path / "missing.bit"))
+    (tmp_path / "my_kit.bit").write_bytes(b"")
+    (tmp_path / "my_kit.xclbin").write_bytes(b"")
+    with pytest.raises(ValueError, match="my_k.xclbin does not exist"):  # rstrip(".bit") strips characters
+        pynq_dpu.DpuOverlay(str(tmp_path / "my_kit.bit"))
+    overlay = pynq_dpu.DpuOverlay(str(tmp_path / "dpu.bit"))
+    with pytest.raises(ValueError, match="does not exist"):
+        overlay.load_model("nowhere.xmodel")
+    (tmp_path / "model.onnx").write_bytes(b"")
+    with pytest.raises(RuntimeError, match="only xmodel"):
+        overlay.load_model(str(tmp_path / "model.onnx"))
+    assert Path(pynq_dpu.VART_CONF).read_text() == "firmware: " + str(Path(pynq_dpu.XCL_DST_PATH) / "dpu.xclbin")
 
 
 def test_several_dpu_subgraphs_and_other_models_are_refused(fakes, tmp_path):
@@ -176,8 +279,9 @@ def test_float32_buffers_would_truncate_and_overflow(fakes, emulation, tmp_path)
     outs = [np.zeros(t.dims, np.float32) for t in runner.get_output_tensors()]
     runner.wait(runner.execute_async([np.ones((1, H, W, 1), np.float32)], outs))
     assert int(seen[0].min()) == -128
-    with pytest.raises(vart.FakeAbort, match="dtype"):
-        runner.execute_async([np.ones((1, H, W, 1), np.int16)], outs)
+    runner.execute_async([np.ones((1, H, W, 1), np.int16)], outs)  # int16 is XINT too (runner_py_module.cpp@v2.5)
+    with pytest.raises(vart.FakeAbort, match="unsupported data type"):
+        runner.execute_async([np.ones((1, H, W, 1), np.float64)], outs)
 
 
 def test_one_runner_per_thread(fakes, emulation, tmp_path):

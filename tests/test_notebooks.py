@@ -1,5 +1,5 @@
 """Every notebook runs top to bottom on the PC path (INT8 emulation), and on a fake board (tests/fakes on the
-kernel's path: pynq_dpu + vart + xir as docs/VITIS_AI_NOTES.md describes) it takes the DPU backend."""
+kernel's path: pynq_dpu + vart + xir built from the real sources, docs/TOOLCHAIN.md) it takes the DPU backend."""
 import os
 import sys
 from pathlib import Path

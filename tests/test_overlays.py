@@ -93,7 +93,7 @@ def test_the_b1600_fingerprint_is_unknown_rather_than_invented():
     with pytest.raises(ConfigError, match=r"Vitis AI '1\.4'"):
         BOARDS["kv260"].expected_fingerprint("1.4")
     rows = {row["board"]: row for row in manifest()}
-    assert rows["ultra96"]["fingerprints"] == {"any": "unknown here (docs/VITIS_AI_NOTES.md does not record it)"}
+    assert rows["ultra96"]["fingerprints"] == {"any": "unknown here (not verified in the sources docs/TOOLCHAIN.md cites)"}
     assert rows["kv260"]["fingerprints"] == {"2.5": "0x101000016010407", "3.0": "0x101000056010407",
                                              "3.5": "0x101000056010407"}
 

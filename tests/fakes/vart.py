@@ -1,54 +1,107 @@
-"""A fake of VART's Python ``vart`` module (not on PyPI) that behaves as docs/VITIS_AI_NOTES.md describes.
+"""A fake of VART's Python ``vart`` module (not on PyPI), built from the real sources (docs/TOOLCHAIN.md,
+"xir and VART on the board" and "Fingerprints and the fingerprint check").
 
-- ``Runner.create_runner(subgraph, "run")`` on a DPU subgraph; a fingerprint that differs from the loaded overlay's
-  "aborts the process" (here: raises ``FakeAbort``, a BaseException no ``except Exception`` catches).
-- Tensors have ``name``, ``dims`` (NHWC) and ``get_attr("fix_point")``; outputs come in tensor-name order.
-- ``execute_async(inputs, outputs)`` takes lists of numpy arrays; dtype int8 or float32, anything else aborts; shape
-  and strides are not checked, but a buffer of the wrong size or layout "corrupts memory" (FakeAbort). With float32
-  inputs the conversion truncates and wraps: ``(int8)(x * 2**fp)``. It is synchronous and returns
-  ``(job_id, status)``; ``wait`` takes that tuple.
-- What the DPU computes is ``network``: a callable int8 NHWC input -> {output tensor name: int8 array}, set by the
-  test; else, with $FAKE_VART_INT8_MODEL naming an INT8 QDQ model, that model in the emulation backend (outputs
-  matched by channel count; for notebooks run on the fake board); else a deterministic function of the input.
+What it mirrors, and from where (Vitis-AI tag v2.5, ``VART`` = ``src/Vitis-AI-Runtime/VART/vart``):
+
+- ``Runner.create_runner(subgraph, mode="")`` keeps the subgraph as a raw pointer and reads it on every run
+  (``dpu-runner/src/dpu_kernel.cpp@v2.5``; the binding in ``runner/python/runner_py_module.cpp@v2.5`` adds no
+  keep-alive). Here it keeps the xir fake's Subgraph, whose Graph must still be alive at every run.
+- Creating the runner opens the DPU that XRT knows from the .xclbin named in /etc/vart.conf. If that .xclbin is
+  not the one built with the programmed bitstream, XRT drives a DPU that is not there: ``FakeAbort`` at the first
+  run (on a board: a hang, a crash or garbage). The fake pynq_dpu writes the conf and the files.
+- The fingerprint check happens when a job runs, in ``execute_async``, not at ``create_runner`` /
+  ``load_model``: ``LOG_IF(FATAL, XLNX_ENABLE_FINGERPRINT_CHECK && !check_fingerprint)``, skipped when the
+  model's or the DPU's fingerprint is 0 (``dpu-runner/src/dpu_runner_base_imp.cpp@v2.5`` l. 648-683).
+- Tensors are xir.Tensor objects (``name``, ``dims`` NHWC, ``get_attr``, which aborts on a missing key); the
+  outputs come in tensor-name order.
+- ``execute_async(inputs, outputs, enable_dynamic_array=False)``: lists of buffers; int8 and int16 are XINT,
+  float32 is FLOAT, any other format is ``CHECK(... "unsupported data type")``, an abort
+  (``runner_py_module.cpp@v2.5`` l. 163-176). Shape and strides are not checked: a buffer of the wrong size
+  corrupts memory (FakeAbort). With float32 inputs the conversion truncates and wraps: ``(int8)(x * 2**fp)``.
+- The edge runner is synchronous, releases the GIL, always returns job ``(1, 0)``; ``wait`` returns 0; a second
+  ``execute_async`` on a runner still busy aborts with ``CHECK(my_input_.empty())``
+  (``dpu-runner/src/imp/dpu_runner_ddr.cpp@v2.5`` l. 172-212).
+
+What the DPU computes, in this order of choice:
+``network`` (a callable int8 NHWC input -> {output tensor name: int8 array}, set by a test);
+$FAKE_VART_REPLAY, an .npz of recorded runs (``input``, ``semi``, ``desc`` stacked; what board-check's
+``--record`` and $FAKE_VART_RECORD write), looked up by the input's bytes (an input not in it aborts); $FAKE_VART_INT8_MODEL, an INT8 QDQ model run by the emulation backend (needs onnxruntime);
+else a deterministic function of the input. $FAKE_VART_PERTURB="TENSOR:INDEX:DELTA" (or ``perturb``) adds DELTA
+to one byte of one output of the first run, so tests can check that a bit-exactness report finds it.
 """
-import itertools
+import hashlib
 import os
+import threading
+import time
 
 import numpy as np
 
-
-class FakeAbort(BaseException):
-    """What would kill the Python process on a board."""
-
+from xir import FakeAbort, Subgraph  # noqa: F401  (FakeAbort is this module's too, as tests use it)
 
 network = None
-overlay_fingerprint = None  # set by pynq_dpu.DpuOverlay; None: no overlay programmed
+perturb = None  # (tensor name, flat index, delta)
 created = []  # every runner made, for tests
 dtypes_seen = []
+XINT = (np.int8, np.int16)
+
+# Set by the fake pynq_dpu: where /etc/vart.conf is, and the bitstream the PL was programmed with.
+programmed = {"bitstream": None, "xclbin": None, "fingerprint": None, "vart_conf": None}
 
 
-class Tensor:
-    def __init__(self, xtensor):
-        self.name = xtensor.name
-        self.dims = list(xtensor.shape)
-        self._fix_point = xtensor.fix_point
-        self.dtype = "xint8"
-
-    def get_attr(self, key: str):
-        if key != "fix_point" or self._fix_point is None:
-            raise RuntimeError(f"tensor {self.name} has no attribute {key}")
-        return self._fix_point
+def input_key(x: np.ndarray) -> str:
+    """How a recording names an input [H, W, 1]: the SHA-1 of its int8 bytes."""
+    return hashlib.sha1(np.ascontiguousarray(x, np.int8).tobytes()).hexdigest()
 
 
-def _emulated(path, outputs):
+ROLES = {65: "semi", 256: "desc"}  # outputs are told apart by channel count
+
+
+def load_recording(path) -> dict:
+    """{input key: {"semi": array, "desc": array}} from an .npz holding ``input``, ``semi``, ``desc`` stacked on
+    axis 0 (what board-check and $FAKE_VART_RECORD write)."""
+    if not os.path.isfile(path):
+        return {}
+    with np.load(path) as data:
+        return {input_key(x): {"semi": s, "desc": d} for x, s, d in zip(data["input"], data["semi"], data["desc"])}
+
+
+def _record(path, x, by_role) -> None:
+    """Add one run to the recording at ``path`` (rewritten whole, atomically: it is small)."""
+    arrays = {"input": [], "semi": [], "desc": []}
+    if os.path.isfile(path):
+        with np.load(path) as data:
+            arrays = {k: list(data[k]) for k in arrays}
+    if any(np.array_equal(x[0], seen) for seen in arrays["input"]):
+        return
+    arrays["input"].append(x[0])
+    for role in ("semi", "desc"):
+        arrays[role].append(by_role[role][0])
+    tmp = f"{path}.{os.getpid()}.tmp.npz"
+    np.savez_compressed(tmp, **{k: np.stack(v) for k, v in arrays.items()})
+    os.replace(tmp, path)
+
+
+def _replay(path):
+    runs = load_recording(path)
+
+    def compute(x, outputs):
+        key = input_key(x[0])
+        if key not in runs:
+            raise FakeAbort(f"the replayed DPU has no recorded output for this input ({key[:12]}) in {path}: "
+                            "record it again on the host (make board-replay)")
+        return {t.name: runs[key][ROLES[t.dims[-1]]][None] for t in outputs}
+
+    return compute
+
+
+def _emulated(path):
     from superpoint_dpu.runtime.emulation import EmulationBackend
 
     emu = EmulationBackend(path)
-    role = {65: "semi", 256: "desc"}
 
-    def compute(x):
+    def compute(x, outputs):
         out = emu.run(x)
-        return {t.name: out[role[t.dims[-1]]] for t in outputs}
+        return {t.name: out[ROLES[t.dims[-1]]] for t in outputs}
 
     return compute
 
@@ -59,72 +112,141 @@ def _default_network(x, outputs):
     return {t.name: rng.integers(-128, 128, size=t.dims, dtype=np.int8) for t in outputs}
 
 
-class Runner:
-    _jobs = itertools.count(1)
+_perturbed = []  # the perturbation is applied once per process: one byte of one run
 
+
+def _perturbation():
+    if _perturbed:
+        return None
+    text = os.environ.get("FAKE_VART_PERTURB")
+    if perturb is not None:
+        change = perturb
+    elif text:
+        name, index, delta = text.rsplit(":", 2)
+        change = name, int(index), int(delta)
+    else:
+        return None
+    _perturbed.append(change)
+    return change
+
+
+def _configured_xclbin():
+    conf = programmed["vart_conf"]
+    if conf is None or not os.path.isfile(conf):
+        return None
+    with open(conf) as f:
+        line = f.readline().strip()
+    return line.split(" ", 1)[1] if line.startswith("firmware:") and " " in line else None
+
+
+def _same_file(a, b) -> bool:
+    try:
+        with open(a, "rb") as fa, open(b, "rb") as fb:
+            return fa.read() == fb.read()
+    except OSError:
+        return False
+
+
+class Runner:
     def __init__(self, subgraph):
-        self.subgraph = subgraph
-        self.inputs = [Tensor(t) for t in subgraph.node.inputs]
-        self.outputs = sorted((Tensor(t) for t in subgraph.node.outputs), key=lambda t: t.name)
+        self._subgraph = subgraph  # a raw pointer: the Graph is not kept alive
+        self._inputs = subgraph.get_input_tensors()
+        self._outputs = sorted(subgraph.get_output_tensors(), key=lambda t: t.name)
+        self._busy = threading.Lock()
+        self._compute = None
         self.calls = 0
         self.waited = []
 
     @staticmethod
-    def create_runner(subgraph, mode: str = "run") -> "Runner":
-        if mode != "run":
+    def create_runner(subgraph, mode: str = "") -> "Runner":
+        if mode not in ("", "run"):
             raise RuntimeError(f"unknown runner mode {mode}")
-        if subgraph.get_attr("device").upper() != "DPU":
+        if not subgraph.has_attr("device") or subgraph.get_attr("device").upper() != "DPU":
             raise RuntimeError(f"subgraph {subgraph.get_name()} is not a DPU subgraph")
-        if overlay_fingerprint is None:
+        if programmed["bitstream"] is None:
             raise FakeAbort("no DPU overlay is loaded: xrt cannot find a DPU (process aborts)")
-        fingerprint = subgraph.get_attr("dpu_fingerprint")
-        if fingerprint != overlay_fingerprint:
-            raise FakeAbort(f"CHECK fingerprint fail: 0x{fingerprint:x} vs 0x{overlay_fingerprint:x} (process aborts)")
         runner = Runner(subgraph)
         created.append(runner)
         return runner
 
     def get_input_tensors(self):
-        return list(self.inputs)
+        return list(self._inputs)
 
     def get_output_tensors(self):
-        return list(self.outputs)
+        return list(self._outputs)
 
     @staticmethod
     def _check(buffers, tensors, what):
-        if not isinstance(buffers, list) or len(buffers) != len(tensors):
+        if not isinstance(buffers, (list, tuple)) or len(buffers) != len(tensors):
             raise FakeAbort(f"{what}: expected a list of {len(tensors)} arrays (process aborts)")
         for buf, t in zip(buffers, tensors):
             dtypes_seen.append(str(buf.dtype))
-            if buf.dtype not in (np.int8, np.float32):
-                raise FakeAbort(f"{what} {t.name}: unsupported dtype {buf.dtype} (process aborts)")
-            if buf.size != int(np.prod(t.dims)) or not buf.flags["C_CONTIGUOUS"]:
+            if buf.dtype not in XINT + (np.float32,):
+                raise FakeAbort(f"{what} {t.name}: unsupported data type {buf.dtype} (CHECK fails, process aborts)")
+            if buf.size != t.get_data_size() or not buf.flags["C_CONTIGUOUS"]:
                 raise FakeAbort(f"{what} {t.name}: buffer of {buf.size} elements for {t.dims} (memory corrupted)")
 
-    def execute_async(self, inputs, outputs):
-        self._check(inputs, self.inputs, "input")
-        self._check(outputs, self.outputs, "output")
-        x = inputs[0]
-        if x.dtype == np.float32:
-            fp = self.inputs[0].get_attr("fix_point")
-            x = (x * 2.0 ** fp).astype(np.int64).astype(np.int8)  # truncation, then wrap-around
-        x = x.reshape(self.inputs[0].dims)
-        if network is None and os.environ.get("FAKE_VART_INT8_MODEL") and not hasattr(self, "_emulation"):
-            self._emulation = _emulated(os.environ["FAKE_VART_INT8_MODEL"], self.outputs)
-        compute = network or getattr(self, "_emulation", None) or (lambda a: _default_network(a, self.outputs))
-        result = compute(x)
-        for buf, t in zip(outputs, self.outputs):
-            q = np.asarray(result[t.name], np.int8).reshape(t.dims)
-            flat = buf.reshape(-1)
-            if buf.dtype == np.float32:
-                flat[:] = (q.astype(np.float32) * np.float32(2.0 ** -t.get_attr("fix_point"))).reshape(-1)
+    def _check_hardware(self):
+        xclbin = _configured_xclbin()
+        if xclbin is None or not _same_file(xclbin, programmed["xclbin"]):
+            raise FakeAbort(f"/etc/vart.conf names {xclbin}, which is not the .xclbin of the programmed bitstream "
+                            f"{programmed['bitstream']}: XRT drives a DPU that is not there (hang or crash)")
+        model = self._subgraph.get_attr("dpu_fingerprint") if self._subgraph.has_attr("dpu_fingerprint") else 0
+        dpu = programmed["fingerprint"] or 0
+        enabled = os.environ.get("XLNX_ENABLE_FINGERPRINT_CHECK", "1") != "0"
+        if enabled and model and dpu and model != dpu:
+            raise FakeAbort(f"CHECK fingerprint fail ! model_fingerprint 0x{model:x} dpu_fingerprint 0x{dpu:x}; "
+                            "fingerprint check failure. (process aborts)")
+
+    def _network(self):
+        if network is not None:
+            return lambda x, outputs: network(x)
+        if self._compute is None:
+            if os.environ.get("FAKE_VART_REPLAY"):
+                self._compute = _replay(os.environ["FAKE_VART_REPLAY"])
+            elif os.environ.get("FAKE_VART_INT8_MODEL"):
+                self._compute = _emulated(os.environ["FAKE_VART_INT8_MODEL"])
             else:
-                flat[:] = q.reshape(-1)
-        self.calls += 1
-        return next(self._jobs), 0
+                self._compute = _default_network
+        return self._compute
+
+    def execute_async(self, inputs, outputs, enable_dynamic_array: bool = False):
+        self._check(inputs, self._inputs, "input")
+        self._check(outputs, self._outputs, "output")
+        if not self._busy.acquire(blocking=False):
+            raise FakeAbort("Check failed: my_input_.empty(): two execute_async calls on one runner (process aborts)")
+        try:
+            self._subgraph.get_name()  # the kernel reads its subgraph on every run
+            self._check_hardware()
+            time.sleep(0.001)  # the DPU works; the GIL is released
+            x = inputs[0]
+            if x.dtype == np.float32:
+                fp = self._inputs[0].get_attr("fix_point")
+                x = (x * 2.0 ** fp).astype(np.int64).astype(np.int8)  # truncation, then wrap-around
+            x = np.ascontiguousarray(x.reshape(self._inputs[0].dims).astype(np.int8))
+            result = self._network()(x, self._outputs)
+            if os.environ.get("FAKE_VART_RECORD"):
+                _record(os.environ["FAKE_VART_RECORD"], x,
+                        {ROLES[t.dims[-1]]: np.asarray(result[t.name], np.int8) for t in self._outputs})
+            change = _perturbation()
+            for buf, t in zip(outputs, self._outputs):
+                q = np.array(result[t.name], np.int8).reshape(t.dims)
+                if change is not None and change[0] == t.name:
+                    flat = q.reshape(-1)
+                    flat[change[1]] = np.int8((int(flat[change[1]]) + change[2] + 128) % 256 - 128)
+                target = buf.reshape(-1)
+                if buf.dtype == np.float32:
+                    target[:] = (q.astype(np.float32) * np.float32(2.0 ** -t.get_attr("fix_point"))).reshape(-1)
+                else:
+                    target[:] = q.reshape(-1)
+            self.calls += 1
+        finally:
+            self._busy.release()
+        return 1, 0
 
     def wait(self, job):
-        if not isinstance(job, tuple) or len(job) != 2:
-            raise TypeError("wait() takes the (job_id, status) tuple returned by execute_async")
+        if not isinstance(job, (tuple, list)) or len(job) != 2:
+            raise TypeError("wait(): incompatible function arguments; it takes the (job_id, status) pair that "
+                            "execute_async returned")
         self.waited.append(job[0])
         return 0

@@ -1,105 +1,98 @@
-"""The fake ``pytorch_nndct.apis``: torch_quantizer and Inspector (see the package docstring for what is enforced)."""
+"""The fake ``pytorch_nndct.apis`` of Vitis AI 2.5: ``torch_quantizer`` and ``Inspector`` with the signatures of
+``src/Vitis-AI-Quantizer/vai_q_pytorch/pytorch_binding/pytorch_nndct/apis.py@v2.5`` (see the package docstring
+for the behaviours). 2.5's ``torch_quantizer`` has no ``target`` parameter (it appears in 3.0), so passing one is
+the TypeError the real one raises. ``TORCH_QUANTIZER_PARAMETERS`` records the 2.5 parameter names, in order.
+"""
 import json
 import os
-import re
 from pathlib import Path
 
 import torch
 
-from . import FT_PARAM, QUANT_INFO, Recorder, as_inputs, batch_size, check_device, record, write_xmodel
+from . import FT_PARAM, QUANT_INFO, Processor, QatProcessor, as_tuple, check_args, record, screen, write_xmodel  # noqa: F401
 
-TARGET_NAME = re.compile(r"DPU[A-Z0-9]+_ISA\d+_[A-Z0-9_]+")
-TARGET_FINGERPRINT = re.compile(r"0x[0-9a-fA-F]+")
-
-
-def check_target(target):
-    if target is not None and not (TARGET_NAME.fullmatch(target) or TARGET_FINGERPRINT.fullmatch(target)):
-        raise ValueError("unknown target {!r}: give a DPU name such as DPUCZDX8G_ISA1_B4096 or a fingerprint "
-                         "such as 0x101000016010407".format(target))
+TORCH_QUANTIZER_PARAMETERS = ("quant_mode", "module", "input_args", "state_dict_file", "output_dir", "bitwidth",
+                              "mix_bit", "device", "lstm", "app_deploy", "qat_proc", "custom_quant_ops",
+                              "quant_config_file")
+# DPU names of the fingerprints the project uses (hardware/inspector.py@v2.5 names its report after the DPU).
+DPU_NAMES = {0x101000016010407: "DPUCZDX8G_ISA1_B4096", 0x101000056010407: "DPUCZDX8G_ISA1_B4096"}
 
 
 class torch_quantizer(object):
     def __init__(self, quant_mode, module, input_args=None, state_dict_file=None, output_dir="quantize_result",
-                 bitwidth=8, device=torch.device("cuda"), quant_config_file=None, target=None):
-        if quant_mode not in ("calib", "test"):
-            raise ValueError("quant_mode must be 'calib' or 'test', got {!r}".format(quant_mode))
-        if not isinstance(module, torch.nn.Module):
-            raise TypeError("type of 'module' should be 'torch.nn.Module'.")
-        check_target(target)
-        self.device = check_device(device)
-        inputs = as_inputs(input_args)
-        if any(t.device.type != self.device.type for t in inputs):
-            raise TypeError("Device of quantizer is {}, device of model and data should match device of "
-                            "quantizer".format(self.device.type))
-        self.quant_mode = quant_mode
-        self.output_dir = str(output_dir)
-        self.module = module
-        if quant_mode == "test" and not os.path.isfile(os.path.join(self.output_dir, QUANT_INFO)):
-            raise RuntimeError("Quantization result file does not exist: {}. Run quant_mode 'calib' and "
-                               "export_quant_config first".format(os.path.join(self.output_dir, QUANT_INFO)))
-        torch.jit.trace(module, inputs, check_trace=False)
-        self._quant_model = Recorder(module, "quant_model")
+                 bitwidth=None, mix_bit=False, device=torch.device("cuda"), lstm=False, app_deploy="CV",
+                 qat_proc=False, custom_quant_ops=None, quant_config_file=None):
+        if bitwidth is None and quant_config_file is None:
+            bitwidth = 8
+        self.processor = Processor(quant_mode, module, input_args, output_dir, device)
+        self.quant_mode = self.processor.quant_mode
+        self.output_dir = self.processor.output_dir
+        self.module = self.processor.module
         self._finetuned = False
-        record("torch_quantizer", quant_mode=quant_mode, module=type(module).__name__, output_dir=self.output_dir,
-               bitwidth=bitwidth, device=self.device.type, target=target, batch=batch_size(inputs))
+        record("torch_quantizer", quant_mode=self.quant_mode, module=type(module).__name__,
+               output_dir=self.output_dir, bitwidth=bitwidth, device=self.processor.device.type,
+               batch=int(as_tuple(self.processor.inputs)[0].shape[0]))
 
     @property
     def quant_model(self):
-        return self._quant_model
+        return self.processor.quant_model
 
     def fast_finetune(self, run_fn, run_args):
-        if self.quant_mode != "calib":
-            raise RuntimeError("fast_finetune works in quant_mode 'calib' only")
-        if self._quant_model.forwards:
-            raise RuntimeError("fast_finetune must come before the calibration forward passes")
         record("fast_finetune")
         for _ in range(2):
             run_fn(*run_args)
-        if not self._quant_model.forwards:
-            raise RuntimeError("fast_finetune's run_fn did not forward quant_model")
-        self._quant_model.forwards = []
-        self._finetuned = True
-        os.makedirs(self.output_dir, exist_ok=True)
-        torch.save(self.module.state_dict(), os.path.join(self.output_dir, FT_PARAM))
+        self.processor.quant_model.forwards = []
+        if self.quant_mode == "calib":  # export_param: the finetuned parameters, and the flag in quant_info.json
+            torch.save(self.module.state_dict(), os.path.join(self.output_dir, FT_PARAM))
+            self.processor.info["fast_finetuned"] = True
 
     def load_ft_param(self):
-        if self.quant_mode != "test":
-            raise RuntimeError("load_ft_param works in quant_mode 'test' only")
-        if not os.path.isfile(os.path.join(self.output_dir, FT_PARAM)):
-            raise RuntimeError("Fast finetuned parameter file does not exist; run fast_finetune in 'calib' first")
         record("load_ft_param")
+        if self.quant_mode != "test":
+            return
+        if not os.path.isfile(os.path.join(self.output_dir, FT_PARAM)) or not self.processor.info["fast_finetuned"]:
+            screen("ERROR", "Fast finetuned parameter file does not exist. Please check calibration with fast "
+                            "finetune is done or not.")
+            raise SystemExit(2)
 
     def export_quant_config(self):
+        record("export_quant_config", forwards=len(self.processor.quant_model.forwards))
         if self.quant_mode != "calib":
-            raise RuntimeError("export_quant_config works in quant_mode 'calib' only")
-        if not self._quant_model.forwards:
-            raise RuntimeError("quant_model FORWARD function must be called before exporting quantization result")
-        record("export_quant_config", forwards=len(self._quant_model.forwards))
-        os.makedirs(self.output_dir, exist_ok=True)
-        Path(self.output_dir, QUANT_INFO).write_text(json.dumps({"forwards": len(self._quant_model.forwards)}))
+            return
+        info = dict(self.processor.info, forwards=len(self.processor.quant_model.forwards))
+        Path(self.output_dir, QUANT_INFO).write_text(json.dumps(info))
 
     def export_xmodel(self, output_dir="quantize_result", deploy_check=False):
-        if self.quant_mode != "test":
-            raise RuntimeError("export_xmodel works in quant_mode 'test' only")
-        if not self._quant_model.forwards or self._quant_model.forwards[-1]["batch"] != 1:
-            raise RuntimeError("export_xmodel needs a forward pass of quant_model with batch size 1 first")
         record("export_xmodel", output_dir=str(output_dir), deploy_check=deploy_check)
-        write_xmodel(output_dir, self.module)
+        if self.quant_mode != "test":
+            return
+        write_xmodel(output_dir, self.module, self.processor.quant_model.forwards)
 
 
 class Inspector(object):
     def __init__(self, name_or_fingerprint):
-        check_target(name_or_fingerprint)
-        self.target = name_or_fingerprint
+        if name_or_fingerprint.startswith("0x"):
+            fingerprint = int(name_or_fingerprint, 16)
+            if fingerprint not in DPU_NAMES:
+                raise ValueError("unknown DPU fingerprint {}".format(name_or_fingerprint))
+            self.dpu_name = DPU_NAMES[fingerprint]
+        else:
+            if name_or_fingerprint not in DPU_NAMES.values():
+                raise ValueError("unknown DPU arch name {}".format(name_or_fingerprint))
+            self.dpu_name = name_or_fingerprint
         record("Inspector", target=name_or_fingerprint)
 
     def inspect(self, module, input_args, device=torch.device("cuda"), output_dir="quantize_result",
                 verbose_level=1, image_format=None):
-        check_device(device)
-        if image_format not in (None, "svg", "png"):
-            raise ValueError("image_format must be 'svg' or 'png'")
-        inputs = as_inputs(input_args)
-        torch.jit.trace(module, inputs, check_trace=False)
-        record("inspect", output_dir=str(output_dir), image_format=image_format, batch=batch_size(inputs))
+        check_args(module, input_args)
+        torch.jit.trace(module, as_tuple(input_args), check_trace=False)
+        record("inspect", output_dir=str(output_dir), image_format=image_format,
+               batch=int(as_tuple(input_args)[0].shape[0]))
         os.makedirs(str(output_dir), exist_ok=True)
-        Path(output_dir, "inspect_{}.txt".format(self.target)).write_text("all operations assigned to DPU\n")
+        report = Path(output_dir, "inspect_{}.txt".format(self.dpu_name))
+        report.write_text("# The operators and the devices they are assigned to\nall operations assigned to DPU\n")
+        if image_format is not None:
+            if image_format not in ("svg", "png"):
+                screen("ERROR", "Only support dump svg or png format.")
+                raise SystemExit(1)
+            Path(output_dir, "inspect_{}.{}".format(self.dpu_name, image_format)).write_bytes(b"")
