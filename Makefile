@@ -1,24 +1,46 @@
-# Two commands: `make demo` (set up, then run the demo) and `make test` (set up, then run the tests).
+# Two commands: `make demo` (set up, then run the demo) and `make test` (set up, then run the tests: the host suite,
+# then the board-side suite from the installed wheel in a board-like venv).
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+BOARD_VENV := build/board-venv
+BOARD_REC := build/board-env
 
-.PHONY: demo test setup clean
+.PHONY: demo test host-test board-test setup clean
 
 demo: $(STAMP)
 	$(BIN)/superpoint-dpu demo
 
-test: $(STAMP)
+test: host-test board-test
+
+host-test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The board's environment (numpy 1.26, no torch/onnx/onnxruntime/amd-quark), the wheel installed without the host
+# extras; the fake DPU replays what record.py recorded on the host; the board's recording is then compared with the
+# emulation on the host, as a board owner would do on a PC (tests/board_env/).
+board-test: $(STAMP)
+	rm -rf build/wheel $(BOARD_VENV) $(BOARD_REC)
+	@echo "board-test: building the wheel and a board-like venv (numpy 1.26, no host extras)"
+	$(BIN)/python -m pip wheel --quiet --no-deps --no-build-isolation -w build/wheel .
+	$(PYTHON) -m venv $(BOARD_VENV)
+	$(BOARD_VENV)/bin/python -m pip install --quiet -c tests/board_env/constraints.txt \
+		"$$(ls build/wheel/superpoint_dpu-*.whl)[eval]" pytest nbclient nbformat ipykernel
+	$(BIN)/python tests/board_env/record.py $(BOARD_REC)
+	cd build && SUPERPOINT_DPU_BOARD_ENV=$(CURDIR)/$(BOARD_REC) $(CURDIR)/$(BOARD_VENV)/bin/pytest -q \
+		-p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests/board_env
+	$(BIN)/superpoint-dpu board-check --compare $(BOARD_REC)/board_check_kv260.npz \
+		--int8 $(BOARD_REC)/superpoint_int8.onnx
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
+	@echo "setting up $(VENV) (the first time takes a few minutes: PyTorch, onnxruntime, amd-quark)"
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[host,eval,qat,dev]"
 	touch $(STAMP)
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) build out .pytest_cache

@@ -1,8 +1,8 @@
 """Compile a quantised ``*_int.xmodel`` with ``vai_c_xir`` for a board, and refuse a result pynq_dpu cannot run.
 
 Arch files: ``compile/arch/<board>_vai<version>.json`` (e.g. ``kv260_vai2.5.json``), one per board and Vitis AI
-version, each holding only ``{"fingerprint": "0x..."}``: docs/TOOLCHAIN.md ("vai_c_xir") says an arch.json may
-be just that. Every board here is a DPUCZDX8G_ISA1_B4096, so the files differ only by version (2.5:
+version, each holding only ``{"fingerprint": "0x..."}``: an arch.json may be just that, as DPU-PYNQ's
+``host/arch_ultra96.json@v2.5.0`` is (docs/TOOLCHAIN.md, "vai_c_xir"). Every board here is a DPUCZDX8G_ISA1_B4096, so the files differ only by version (2.5:
 0x101000016010407; 3.0 and 3.5: 0x101000056010407); one file per board keeps the command line naming the board.
 
 ``vai_c_xir`` exists only inside the Vitis AI docker image. Without it, ``compile_xmodel`` raises
@@ -151,7 +151,9 @@ def docker_instructions(xmodel: PathLike, board: str = "kv260", vai: str = "2.5"
     """Shell lines that compile ``xmodel`` inside the Vitis AI ``vai`` docker image, run from ``cwd``.
 
     ``cwd`` is mounted at /workspace; files outside it are mounted at their own absolute paths, and the arch
-    files read-only at CONTAINER_ARCH_DIR, so the command works without superpoint-dpu in the container.
+    files read-only at CONTAINER_ARCH_DIR, so the command works without superpoint-dpu in the container. The
+    image's interactive shell re-executes itself as vitis-ai-user through gosu, with the UID/GID passed in
+    (docs/TOOLCHAIN.md, "The Vitis AI docker"): so the mounted folder must be writable by that user.
     """
     version = normalise_vai(vai)
     spec = get_board(board)
@@ -166,8 +168,9 @@ def docker_instructions(xmodel: PathLike, board: str = "kv260", vai: str = "2.5"
     result = output_path(out_dir, name)
     return "\n".join([
         f"  cd {shlex.quote(str(here))}",
-        f"  docker run -it --rm -v \"$PWD\":/workspace {volumes} -w /workspace {DOCKER_IMAGES[version]} bash"
-        f"    # {DOCKER_IMAGES[version]} is the image of Vitis AI {version}",
+        f"  docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v \"$PWD\":/workspace {volumes} -w /workspace "
+        f"{DOCKER_IMAGES[version]} bash    # {DOCKER_IMAGES[version]} is the image of Vitis AI {version}; the "
+        f"shell runs as vitis-ai-user with your UID/GID, so the results are yours",
         f"  conda activate {CONDA_ENV}",
         f"  {format_command(command)}",
         f"then, outside the container: superpoint-dpu inspect {shlex.quote(str(result))} --board {spec.name} "

@@ -2,9 +2,10 @@
 
 Facts (docs/TOOLCHAIN.md, "Fingerprints and the fingerprint check" and "pynq_dpu 2.5"): the DPU-PYNQ 2.5 overlays are DPUCZDX8G B4096 with 1 core on KV260 and KR260
 (300 MHz, DSP clock 600 MHz), B4096 with 2 cores on ZCU102 and ZCU104, and B1600 on Ultra96; none has the optional
-softmax IP. vai_c_xir writes 0x101000016010407 for B4096 in Vitis AI 2.5 and 0x101000056010407 in 3.0/3.5. What
-the project has not verified (the B1600 fingerprint, the ZCU10x and Ultra96 clocks, Ultra96's core count) is None
-here, never a guess.
+softmax IP. vai_c_xir writes 0x101000016010407 for B4096 in Vitis AI 2.5 and 0x101000056010407 in 3.0/3.5. What is not
+supported yet is None or empty here, never a guess: the ZCU10x and Ultra96 clocks, Ultra96's core count, and the
+Ultra96 B1600 fingerprint (DPU-PYNQ's host/arch_ultra96.json@v2.5.0 has 0x101000016010404, but no arch file or
+test here covers that board yet).
 
 Bitstream: ``DpuOverlay("dpu.bit")`` looks in the working directory, then in pynq_dpu's package folder, where
 ``pip install pynq-dpu`` puts the board's ``dpu.bit`` and ``dpu.xclbin``. It derives the .xclbin name by

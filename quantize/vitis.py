@@ -114,10 +114,11 @@ def prepare(weights=None, equalization: bool = True, probe=None) -> Prepared:
 def docker_instructions(images: str = "/path/to/calibration/images", size: Tuple[int, int] = (480, 640),
                         weights: str = "build/weights.pth", out: str = "build/vitis", board: str = DEFAULT_BOARD,
                         mode: str = "ptq") -> str:
-    """Shell lines that quantise in the Vitis AI docker from the root of this checkout (docs/VITIS_DOCKER.md)."""
+    """Shell lines that quantise in the Vitis AI docker from the root of this checkout (docs/VITIS_DOCKER.md). The
+    image's interactive shell becomes vitis-ai-user with the UID/GID passed in, so the results belong to you."""
     return "\n".join([
-        f"  docker run -it --rm -v \"$PWD\":/workspace -v {images}:/calib:ro -w /workspace "
-        f"xilinx/vitis-ai-cpu:{DEFAULT_VAI} bash",
+        f"  docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v \"$PWD\":/workspace -v {images}:/calib:ro "
+        f"-w /workspace xilinx/vitis-ai-cpu:{DEFAULT_VAI} bash",
         "  conda activate vitis-ai-pytorch",
         f"  python quantize/vitis.py {mode} --weights {weights} --images /calib --size {size[0]}x{size[1]} "
         f"--board {board} --out {out}",
@@ -238,11 +239,12 @@ def inspect_model(model, example, target: str, output_dir, device="cpu", image_f
     with _vai_step("the Inspector"):
         Inspector(target).inspect(model, (example,), device=_device(device), output_dir=str(output_dir), **drawing)
     report = output_dir / "inspect_{}.txt".format(dpu_name(board))
-    if not report.is_file():
-        found = sorted(p.name for p in output_dir.glob("inspect*.txt"))
-        raise VitisQuantizeError(f"the Inspector wrote no {report.name} in {output_dir} (found: "
-                                 f"{', '.join(found) or 'nothing'}); its messages above say why")
-    return report
+    if report.is_file():
+        return report
+    found = sorted(output_dir.glob("inspect_*.txt"), key=lambda p: p.stat().st_mtime)
+    if found:  # a fingerprint the target factory does not register gets a name with the fingerprint in it
+        return found[-1]
+    raise VitisQuantizeError(f"the Inspector wrote no {report.name} in {output_dir}; its messages above say why")
 
 
 def _xmodel_stat(path: Path):

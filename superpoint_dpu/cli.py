@@ -392,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_match)
 
     p = sub.add_parser("demo", help="the whole FP32 pipeline on the bundled image pair")
-    p.add_argument("--pair", type=Path, help="a folder with 1.*, 2.* and H_1_2 (default: tests/data/boat_gf)")
+    p.add_argument("--pair", type=Path, help="a folder with 1.*, 2.* and H_1_2 (default: the bundled boat pair)")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--weights", type=Path)
     p.set_defaults(func=cmd_demo)

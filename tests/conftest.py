@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 FAKES = Path(__file__).parent / "fakes"
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
 BOAT = DATA / "boat_gf"
 TUM = sorted((DATA / "tum_fr2_desk").glob("*.png"))
 

@@ -2,7 +2,7 @@
 
 vai_c_xir cannot run here, so a fake one (a script first on PATH) records its argv and "compiles" by copying a
 chosen xmodel to <out_dir>/<name>.xmodel with meta.json and md5sum.txt beside it, as the real one writes them.
-The copied files are real Vitis AI builds (tests/data/xmodels) or a built SuperPoint look-alike.
+The copied files are real Vitis AI builds (data/xmodels) or a built SuperPoint look-alike.
 """
 import json
 import os
@@ -20,7 +20,7 @@ from superpoint_dpu.compile.vai_c import (ARCH_DIR, CompiledModelRejectedError, 
 from superpoint_dpu.runtime.errors import ConfigError, SuperPointDpuError, XModelError
 from xmodel_factory import FP_25, FP_30, write_superpoint_xmodel
 
-XMODELS = Path(__file__).parent / "data" / "xmodels"
+XMODELS = Path(__file__).parent.parent / "data" / "xmodels"
 TF2_25 = XMODELS / "tf2_custom_op_vai25_kv260.xmodel"
 TF2_30 = XMODELS / "tf2_custom_op_vai30_kv260.xmodel"
 QUANTISED = XMODELS / "VoxelNet_int_vai30.xmodel"
@@ -172,7 +172,7 @@ def test_missing_compiler_gives_the_docker_commands(no_compiler, tmp_path, monke
         compile_xmodel(Path("quantized/SuperPoint_int.xmodel"), "kv260", "2.5", "compiled")
     text = str(info.value)
     assert "vai_c_xir is not on PATH" in text and "Vitis AI docker" in text
-    assert (f'docker run -it --rm -v "$PWD":/workspace -v {ARCH_DIR}:/superpoint_dpu_arch:ro -w /workspace '
+    assert (f'docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v "$PWD":/workspace -v {ARCH_DIR}:/superpoint_dpu_arch:ro -w /workspace '
             "xilinx/vitis-ai-cpu:2.5 bash") in text
     assert "xilinx/vitis-ai-cpu:2.5 is the image of Vitis AI 2.5" in text
     assert "conda activate vitis-ai-pytorch" in text

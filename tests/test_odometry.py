@@ -15,7 +15,7 @@ from superpoint_dpu.evaluation.sequences import (CAMERAS, Camera, Frame, Sequenc
 from superpoint_dpu.runtime.errors import ConfigError
 from superpoint_dpu.runtime.pipeline import Features
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
 ICL_TUM = DATA / "icl_nuim_tum"
 FR2 = DATA / "tum_fr2_desk"
 

@@ -1,6 +1,6 @@
 """QAT (quantize/qat.py), its export (quantize/qat_export.py) and the labels (quantize/labels.py).
 
-Real images from tests/data at tiny sizes, the real default weights; QAT itself runs a few steps only.
+Real images from data/ at tiny sizes, the real default weights; QAT itself runs a few steps only.
 """
 import json
 from dataclasses import asdict

@@ -16,8 +16,8 @@ from superpoint_dpu.runtime.errors import ModelError
 
 ROOT = Path(__file__).resolve().parents[1]
 FAKES = ROOT / "tests" / "fakes"
-TUM_DIR = ROOT / "tests" / "data" / "tum_fr2_desk"
-VOXELNET = ROOT / "tests" / "data" / "xmodels" / "VoxelNet_int_vai30.xmodel"
+TUM_DIR = ROOT / "data" / "tum_fr2_desk"
+VOXELNET = ROOT / "data" / "xmodels" / "VoxelNet_int_vai30.xmodel"
 SIZE = (32, 40)
 N_IMAGES = len(list_images(TUM_DIR))
 KV260_VAI25 = "0x101000016010407"

@@ -1,6 +1,6 @@
 """The xmodel reader and the SuperPoint deployment verdict, on real Vitis AI files and on built ones.
 
-The real files (tests/data/xmodels, Apache-2.0, from Xilinx/Vitis-AI) are checked against the values in their
+The real files (data/xmodels, Apache-2.0, from Xilinx/Vitis-AI) are checked against the values in their
 README and against an independent wire-format walk; the built ones cover what the real ones cannot (a deployable
 SuperPoint, pathological nesting). Mutated copies must either parse or raise XModelError, quickly.
 """
@@ -24,7 +24,7 @@ from superpoint_dpu.compile.xmodel import GraphProto, parse_xmodel, read_xmodel
 from superpoint_dpu.runtime.errors import ConfigError, SuperPointDpuError, XModelError
 from xmodel_factory import superpoint_graph
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
 XMODELS = DATA / "xmodels"
 TF2_25 = XMODELS / "tf2_custom_op_vai25_kv260.xmodel"
 TF2_30 = XMODELS / "tf2_custom_op_vai30_kv260.xmodel"

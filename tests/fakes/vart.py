@@ -5,19 +5,22 @@ What it mirrors, and from where (Vitis-AI tag v2.5, ``VART`` = ``src/Vitis-AI-Ru
 
 - ``Runner.create_runner(subgraph, mode="")`` keeps the subgraph as a raw pointer and reads it on every run
   (``dpu-runner/src/dpu_kernel.cpp@v2.5``; the binding in ``runner/python/runner_py_module.cpp@v2.5`` adds no
-  keep-alive). Here it keeps the xir fake's Subgraph, whose Graph must still be alive at every run.
+  keep-alive). Here it keeps only a weakref to the subgraph's xir.Graph: a run after Python has freed that Graph
+  (no Graph or Subgraph object left) is a use after free, ``FakeAbort``.
 - Creating the runner opens the DPU that XRT knows from the .xclbin named in /etc/vart.conf. If that .xclbin is
   not the one built with the programmed bitstream, XRT drives a DPU that is not there: ``FakeAbort`` at the first
   run (on a board: a hang, a crash or garbage). The fake pynq_dpu writes the conf and the files.
-- The fingerprint check happens when a job runs, in ``execute_async``, not at ``create_runner`` /
-  ``load_model``: ``LOG_IF(FATAL, XLNX_ENABLE_FINGERPRINT_CHECK && !check_fingerprint)``, skipped when the
+- The fingerprint check happens on every job, in ``execute_async``, not at ``create_runner`` /
+  ``load_model``, so the first frame aborts: ``LOG_IF(FATAL, XLNX_ENABLE_FINGERPRINT_CHECK && !check_fingerprint)``, skipped when the
   model's or the DPU's fingerprint is 0 (``dpu-runner/src/dpu_runner_base_imp.cpp@v2.5`` l. 648-683).
 - Tensors are xir.Tensor objects (``name``, ``dims`` NHWC, ``get_attr``, which aborts on a missing key); the
   outputs come in tensor-name order.
-- ``execute_async(inputs, outputs, enable_dynamic_array=False)``: lists of buffers; int8 and int16 are XINT,
-  float32 is FLOAT, any other format is ``CHECK(... "unsupported data type")``, an abort
-  (``runner_py_module.cpp@v2.5`` l. 163-176). Shape and strides are not checked: a buffer of the wrong size
-  corrupts memory (FakeAbort). With float32 inputs the conversion truncates and wraps: ``(int8)(x * 2**fp)``.
+- ``execute_async(inputs, outputs, enable_dynamic_array=False)``: lists of buffers; int8 and int16 are XINT
+  (an int16 buffer is copied byte for byte, cut to the int8 tensor's size, not converted), float32 is FLOAT,
+  any other format is ``CHECK(... "unsupported data type")``, an abort (``runner_py_module.cpp@v2.5``
+  l. 163-176). Shape and strides are not checked: a buffer of the wrong size corrupts memory (FakeAbort). With
+  float32 inputs the conversion truncates without saturation, ``(int8)(x * 2**fp)``; out of range is undefined
+  behaviour in C++, and here it wraps.
 - The edge runner is synchronous, releases the GIL, always returns job ``(1, 0)``; ``wait`` returns 0; a second
   ``execute_async`` on a runner still busy aborts with ``CHECK(my_input_.empty())``
   (``dpu-runner/src/imp/dpu_runner_ddr.cpp@v2.5`` l. 172-212).
@@ -25,7 +28,8 @@ What it mirrors, and from where (Vitis-AI tag v2.5, ``VART`` = ``src/Vitis-AI-Ru
 What the DPU computes, in this order of choice:
 ``network`` (a callable int8 NHWC input -> {output tensor name: int8 array}, set by a test);
 $FAKE_VART_REPLAY, an .npz of recorded runs (``input``, ``semi``, ``desc`` stacked; what board-check's
-``--record`` and $FAKE_VART_RECORD write), looked up by the input's bytes (an input not in it aborts); $FAKE_VART_INT8_MODEL, an INT8 QDQ model run by the emulation backend (needs onnxruntime);
+``--record`` and $FAKE_VART_RECORD write), looked up by the input's bytes, else the nearest recorded input
+within REPLAY_TOLERANCE (another OpenCV may resize differently), else an abort; $FAKE_VART_INT8_MODEL, an INT8 QDQ model run by the emulation backend (needs onnxruntime);
 else a deterministic function of the input. $FAKE_VART_PERTURB="TENSOR:INDEX:DELTA" (or ``perturb``) adds DELTA
 to one byte of one output of the first run, so tests can check that a bit-exactness report finds it.
 """
@@ -33,6 +37,7 @@ import hashlib
 import os
 import threading
 import time
+import weakref
 
 import numpy as np
 
@@ -81,14 +86,22 @@ def _record(path, x, by_role) -> None:
     os.replace(tmp, path)
 
 
+REPLAY_TOLERANCE = 1.0  # mean |difference| in int8 steps under which a recorded input stands for another
+
+
 def _replay(path):
     runs = load_recording(path)
+    with np.load(path) as data:
+        recorded = {input_key(x): x.astype(np.int16) for x in data["input"]}
 
     def compute(x, outputs):
         key = input_key(x[0])
-        if key not in runs:
-            raise FakeAbort(f"the replayed DPU has no recorded output for this input ({key[:12]}) in {path}: "
-                            "record it again on the host (make board-replay)")
+        if key not in runs:  # another OpenCV may resize a grey level differently: take the nearest input
+            same = [(float(np.abs(r - x[0]).mean()), k) for k, r in recorded.items() if r.shape == x[0].shape]
+            distance, key = min(same) if same else (np.inf, None)
+            if distance > REPLAY_TOLERANCE:
+                raise FakeAbort(f"the replayed DPU has no recorded output for this input (nearest: mean difference "
+                                f"{distance:.2f} steps) in {path}: record it again on the host (make board-test)")
         return {t.name: runs[key][ROLES[t.dims[-1]]][None] for t in outputs}
 
     return compute
@@ -149,7 +162,8 @@ def _same_file(a, b) -> bool:
 
 class Runner:
     def __init__(self, subgraph):
-        self._subgraph = subgraph  # a raw pointer: the Graph is not kept alive
+        self._graph = weakref.ref(subgraph.get_graph())  # a raw pointer into the Graph: it is not kept alive
+        self._node = subgraph.node
         self._inputs = subgraph.get_input_tensors()
         self._outputs = sorted(subgraph.get_output_tensors(), key=lambda t: t.name)
         self._busy = threading.Lock()
@@ -191,7 +205,7 @@ class Runner:
         if xclbin is None or not _same_file(xclbin, programmed["xclbin"]):
             raise FakeAbort(f"/etc/vart.conf names {xclbin}, which is not the .xclbin of the programmed bitstream "
                             f"{programmed['bitstream']}: XRT drives a DPU that is not there (hang or crash)")
-        model = self._subgraph.get_attr("dpu_fingerprint") if self._subgraph.has_attr("dpu_fingerprint") else 0
+        model = self._node.attrs.get("dpu_fingerprint", 0)
         dpu = programmed["fingerprint"] or 0
         enabled = os.environ.get("XLNX_ENABLE_FINGERPRINT_CHECK", "1") != "0"
         if enabled and model and dpu and model != dpu:
@@ -216,13 +230,17 @@ class Runner:
         if not self._busy.acquire(blocking=False):
             raise FakeAbort("Check failed: my_input_.empty(): two execute_async calls on one runner (process aborts)")
         try:
-            self._subgraph.get_name()  # the kernel reads its subgraph on every run
+            if self._graph() is None:  # the kernel reads its subgraph on every run
+                raise FakeAbort(f"the runner of subgraph {self._node.name} runs after its xir.Graph was freed: keep "
+                                "the Graph alive as long as its runners (use after free: crash or garbage)")
             self._check_hardware()
             time.sleep(0.001)  # the DPU works; the GIL is released
             x = inputs[0]
-            if x.dtype == np.float32:
+            if x.dtype == np.float32:  # truncation; out of range is undefined in C++, here it wraps
                 fp = self._inputs[0].get_attr("fix_point")
-                x = (x * 2.0 ** fp).astype(np.int64).astype(np.int8)  # truncation, then wrap-around
+                x = (x * 2.0 ** fp).astype(np.int64).astype(np.int8)
+            elif x.dtype == np.int16:  # raw bytes, cut to the int8 tensor's size
+                x = np.frombuffer(x.tobytes(), np.int8)[:x.size]
             x = np.ascontiguousarray(x.reshape(self._inputs[0].dims).astype(np.int8))
             result = self._network()(x, self._outputs)
             if os.environ.get("FAKE_VART_RECORD"):
@@ -237,6 +255,8 @@ class Runner:
                 target = buf.reshape(-1)
                 if buf.dtype == np.float32:
                     target[:] = (q.astype(np.float32) * np.float32(2.0 ** -t.get_attr("fix_point"))).reshape(-1)
+                elif buf.dtype == np.int16:
+                    target.view(np.int8)[:q.size] = q.reshape(-1)
                 else:
                     target[:] = q.reshape(-1)
             self.calls += 1

@@ -6,15 +6,13 @@ What it mirrors, and from where (Vitis-AI tag v2.5, ``VART`` = ``src/Vitis-AI-Ru
 - ``Graph.deserialize(path)`` -> a Graph that owns its subgraphs; ``get_root_subgraph()``,
   ``Subgraph.is_leaf``, ``toposort_child_subgraph()``, ``has_attr``/``get_attr``, ``get_name``
   (``VART/xir/src/python``; used by ``pynq_dpu/dpu.py@v2.5.0`` and ``examples/VART/resnet50_mt_py/resnet50.py@v2.5``).
-- A Subgraph does not keep its Graph alive: the binding hands out raw pointers into the Graph, so a Subgraph
-  of a Graph that Python has collected points into freed memory. Here the Subgraph holds only a weakref and any
-  use after the Graph is gone raises ``FakeAbort`` (on a board: a crash or garbage).
+- A Subgraph object keeps its Graph alive (the binding returns subgraphs with ``reference_internal``, see
+  docs/TOOLCHAIN.md), so here it holds the Graph. What does not keep it alive is a VART runner made from it
+  (tests/fakes/vart.py): once no Python object holds the Graph, the runner points into freed memory.
 - ``get_attr`` of a missing key is ``UNI_LOG_CHECK(... XIR_UNREGISTERED_ATTR)``, a fatal abort, not an
   exception (``VART/xir/src/xir/tensor/tensor_imp.cpp@v2.5`` l. 123-127; the subgraph's is the same check):
   ``FakeAbort``, a BaseException that no ``except Exception`` catches. Call ``has_attr`` first.
 """
-import weakref
-
 from superpoint_dpu.compile.xmodel import read_xmodel
 
 
@@ -52,16 +50,8 @@ class Tensor:
 
 class Subgraph:
     def __init__(self, graph, node):
-        self._graph = weakref.ref(graph)
-        self._node = node
-
-    @property
-    def node(self):
-        """The reader's subgraph node; reading it needs the Graph alive (a raw pointer on the board)."""
-        if self._graph() is None:
-            raise FakeAbort(f"subgraph {self._node.name} is used after its xir.Graph was freed: the Graph must be "
-                            "kept alive as long as its subgraphs and runners are (use after free: crash)")
-        return self._node
+        self._graph = graph  # reference_internal: the Graph lives at least as long as this object
+        self.node = node
 
     @property
     def is_leaf(self) -> bool:
@@ -71,8 +61,7 @@ class Subgraph:
         return self.node.name
 
     def get_graph(self):
-        self.node
-        return self._graph()
+        return self._graph
 
     def has_attr(self, key: str) -> bool:
         return key in self.node.attrs
@@ -83,8 +72,7 @@ class Subgraph:
         return self.node.attrs[key]
 
     def toposort_child_subgraph(self):
-        graph = self._graph()
-        return [Subgraph(graph, child) for child in self.node.children]
+        return [Subgraph(self._graph, child) for child in self.node.children]
 
     def get_input_tensors(self):
         return [Tensor(t) for t in self.node.inputs]
@@ -94,11 +82,8 @@ class Subgraph:
 
 
 class Graph:
-    live = weakref.WeakSet()  # every Graph not yet collected, for tests
-
     def __init__(self, model):
         self.model = model
-        Graph.live.add(self)
 
     @staticmethod
     def deserialize(path: str) -> "Graph":

@@ -13,18 +13,21 @@ Sources (Vitis-AI tag v2.5, ``VAIQ`` = ``src/Vitis-AI-Quantizer/vai_q_pytorch``)
 - ``export_xmodel`` writes ``<output_dir>/<ModuleClassName>_int.xmodel`` only in test mode, and logs rather
   than raises (``qproc/base.py@v2.5`` ``dump_xmodel``): here no file is written without a forward pass, and a
   batch size other than 1 is only logged.
-- ``load_ft_param`` -> ``load_param`` (``VAIQ/pytorch_binding/pytorch_nndct/quantization/fakequantizer.py@v2.5``
-  l. 383-393): in test mode, a missing ``param.pth`` is ``exit(2)``; a present one with ``fast_finetuned``
-  false in quant_info.json is ``exit(2)`` too, and with the key absent a KeyError.
+- ``load_ft_param`` -> ``load_param`` (``VAIQ/pytorch_binding/pytorch_nndct/quantization/torchquantizer.py@v2.5``
+  l. 532-541 for the DPU target): in test mode, a missing ``param.pth`` is ``exit(2)``; a present one with
+  ``fast_finetuned`` false in quant_info.json is ``exit(2)`` too, and with the key absent a KeyError.
+- ``export_quant_config`` writes quant_info.json in either mode.
 - ``QatProcessor(model, inputs, bitwidth, mix_bit=False, device=cuda)``
   (``VAIQ/pytorch_binding/pytorch_nndct/quantization/quant_aware_training.py@v2.5``): keeps ``inputs`` as given,
   and ``deployable_model(src_dir, used_for_xmodel=True)`` calls ``self._inputs.to(cpu)``, so inputs must be a
-  tensor (a tuple is an AttributeError); it writes a ``.qat`` scratch folder in the working directory;
-  ``trainable_model`` refuses a module called twice per forward and replaced quantisable classes;
-  ``to_deployable`` writes ``deployable.pth``; ``export_xmodel(output_dir, deploy_check=False)`` needs
-  ``deployable_model`` first (RuntimeError) and CPU parameters (ValueError).
+  tensor (a tuple is an AttributeError); ``bitwidth`` has no default; ``device`` is kept as given (so
+  ``trainable_model`` moves the model there, CUDA or not); it writes a ``.qat`` scratch folder in the working
+  directory; ``trainable_model`` refuses a module called twice per forward and replaced quantisable classes;
+  ``to_deployable`` writes ``deployable.pth`` and keeps a test-mode processor;
+  ``export_xmodel(output_dir, deploy_check=False)`` needs a processor (RuntimeError) with CPU parameters
+  (ValueError).
 
-``export_xmodel`` writes a copy of the real quantised xmodel tests/data/xmodels/VoxelNet_int_vai30.xmodel.
+``export_xmodel`` writes a copy of the real quantised xmodel data/xmodels/VoxelNet_int_vai30.xmodel.
 """
 import json
 import os
@@ -41,7 +44,7 @@ QUANT_INFO = "quant_info.json"
 FT_PARAM = "param.pth"
 DEPLOYABLE = "deployable.pth"
 QAT_DIR = ".qat"
-XMODEL_SOURCE = Path(__file__).resolve().parents[2] / "data" / "xmodels" / "VoxelNet_int_vai30.xmodel"
+XMODEL_SOURCE = Path(__file__).resolve().parents[3] / "data" / "xmodels" / "VoxelNet_int_vai30.xmodel"
 QUANTISABLE = (nn.Conv2d, nn.Linear, nn.ConvTranspose2d, nn.MaxPool2d, nn.AvgPool2d, nn.ReLU)
 
 
@@ -204,7 +207,8 @@ class QatProcessor(object):
         os.makedirs(os.path.join(str(output_dir), "test"), exist_ok=True)
         torch.save(self._model.state_dict(), os.path.join(str(output_dir), DEPLOYABLE))
         Path(output_dir, QUANT_INFO).write_text(json.dumps({"fast_finetuned": False}))
-        return Recorder(self._model, "to_deployable_model")
+        self._qprocessor = Processor("test", self._model, self._inputs, output_dir, self._device)  # kept, as 2.5 does
+        return self._qprocessor.quant_model
 
     def deployable_model(self, src_dir, used_for_xmodel=False):
         if used_for_xmodel:

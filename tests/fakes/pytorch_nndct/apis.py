@@ -14,8 +14,9 @@ from . import FT_PARAM, QUANT_INFO, Processor, QatProcessor, as_tuple, check_arg
 TORCH_QUANTIZER_PARAMETERS = ("quant_mode", "module", "input_args", "state_dict_file", "output_dir", "bitwidth",
                               "mix_bit", "device", "lstm", "app_deploy", "qat_proc", "custom_quant_ops",
                               "quant_config_file")
-# DPU names of the fingerprints the project uses (hardware/inspector.py@v2.5 names its report after the DPU).
-DPU_NAMES = {0x101000016010407: "DPUCZDX8G_ISA1_B4096", 0x101000056010407: "DPUCZDX8G_ISA1_B4096"}
+# The DPU names the 2.5 target factory registers (hardware/inspector.py@v2.5 names its report after the DPU); a
+# fingerprint it does not register gets the name "<arch>_<16 hex digits>" (docs/TOOLCHAIN.md, the Inspector).
+DPU_NAMES = {0x101000016010407: "DPUCZDX8G_ISA1_B4096"}
 
 
 class torch_quantizer(object):
@@ -57,8 +58,6 @@ class torch_quantizer(object):
 
     def export_quant_config(self):
         record("export_quant_config", forwards=len(self.processor.quant_model.forwards))
-        if self.quant_mode != "calib":
-            return
         info = dict(self.processor.info, forwards=len(self.processor.quant_model.forwards))
         Path(self.output_dir, QUANT_INFO).write_text(json.dumps(info))
 
@@ -73,9 +72,7 @@ class Inspector(object):
     def __init__(self, name_or_fingerprint):
         if name_or_fingerprint.startswith("0x"):
             fingerprint = int(name_or_fingerprint, 16)
-            if fingerprint not in DPU_NAMES:
-                raise ValueError("unknown DPU fingerprint {}".format(name_or_fingerprint))
-            self.dpu_name = DPU_NAMES[fingerprint]
+            self.dpu_name = DPU_NAMES.get(fingerprint, "DPUCZDX8G_ISA1_B4096_{:016x}".format(fingerprint))
         else:
             if name_or_fingerprint not in DPU_NAMES.values():
                 raise ValueError("unknown DPU arch name {}".format(name_or_fingerprint))
@@ -85,6 +82,9 @@ class Inspector(object):
     def inspect(self, module, input_args, device=torch.device("cuda"), output_dir="quantize_result",
                 verbose_level=1, image_format=None):
         check_args(module, input_args)
+        if device.type == "cuda" and not torch.cuda.is_available():  # no CPU fallback here, unlike torch_quantizer
+            raise RuntimeError("Attempting to deserialize object on a CUDA device but torch.cuda.is_available() "
+                               "is False")
         torch.jit.trace(module, as_tuple(input_args), check_trace=False)
         record("inspect", output_dir=str(output_dir), image_format=image_format,
                batch=int(as_tuple(input_args)[0].shape[0]))
