@@ -72,3 +72,4 @@ def test_board_check_refuses_what_would_abort_on_the_board(board, tmp_path, caps
     wrong = write_superpoint_xmodel(tmp_path / "vai30.xmodel", h=H, w=W, fingerprint=FP_30)
     assert main(["board-check", "--xmodel", str(wrong)]) == 2
     assert "0x101000056010407" in capsys.readouterr().err and vart.created == []
+

@@ -231,3 +231,16 @@ def test_bench_on_int8_heads_is_exact_and_sparse(int8_model):
     result = run_bench(outputs, "tum", repeats=1, rounds=1, warmup=0, fix_points=fix_points)
     assert all(result.identical.values()) and result.tensors == "int8"
     assert 0 < result.cells_evaluated < 1
+
+
+def test_the_input_rounding_is_the_quantizers_and_any_rule_agrees_on_pixels():
+    """vai_q_pytorch's DPU quantizer rounds the network input half up, like every activation (torchquantizer.py@v2.5
+    l. 130-136: method 2; method 3, std::round, is for parameters only; docs/TOOLCHAIN.md, "DPU numerics"). For
+    the non-negative pixel values the two rules give the same codes, so quantize_input is right either way."""
+    from superpoint_dpu.runtime.fixed_point import float2fix
+
+    pixels = (np.arange(256, dtype=np.float32) / 255.0).reshape(16, 16)
+    for fp in range(-2, 9):
+        half_up = quantize_input(pixels, fp)[0, ..., 0]
+        assert np.array_equal(half_up, float2fix(pixels, fp, 8, "STD_ROUND"))
+        assert np.array_equal(half_up, np.clip(np.floor(pixels * np.float32(2.0 ** fp) + 0.5), -128, 127))

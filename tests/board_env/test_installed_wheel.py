@@ -88,3 +88,13 @@ def test_notebook_runs_on_the_fake_board_from_the_wheel(board, tmp_path, name):
     assert "DPU on the kv260" in text and "fingerprint checked" in text, text
     images = sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     assert images >= 1
+
+
+def test_the_on_board_suite_passes_on_the_fake_board(board, tmp_path):
+    """tests/board runs on real hardware only; here it runs on the fake board, so that it cannot rot unseen."""
+    _, env = board
+    env = dict(env, SUPERPOINT_DPU_BOARD_SUITE_ON_FAKE="1")
+    suite = Path(__file__).resolve().parents[1] / "board"
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "board", str(suite)],
+                          env=env, cwd=str(tmp_path), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "5 passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]

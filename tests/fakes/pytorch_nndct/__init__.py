@@ -99,15 +99,20 @@ def as_tuple(input_args):
 
 
 class Recorder(nn.Module):
-    """Wraps the float module; records every forward with its batch size, mode and device."""
+    """Wraps the float module; records every forward with its batch size, mode and device. With ``device``, an
+    input on another device is the TypeError the quantizer raises (torchquantizer.py@v2.5 l. 123-125)."""
 
-    def __init__(self, module, label):
+    def __init__(self, module, label, device=None):
         super().__init__()
         self.module = module
         self.label = label
+        self.device = device
         self.forwards = []
 
     def forward(self, *inputs):
+        if self.device is not None and inputs[0].device.type != self.device.type:
+            raise TypeError("Device of quantizer is {}, device of model and data should match device of "
+                            "quantizer".format(self.device.type))
         self.forwards.append({"batch": int(inputs[0].shape[0]), "training": self.training,
                               "device": inputs[0].device.type})
         record(self.label + ".forward", batch=int(inputs[0].shape[0]), training=self.training)
@@ -150,7 +155,7 @@ class Processor(object):
                 self.info = json.load(f)
         self.module, self.inputs = to_device(module, input_args, self.device)
         torch.jit.trace(self.module, as_tuple(self.inputs), check_trace=False)
-        self.quant_model = Recorder(self.module, "quant_model")
+        self.quant_model = Recorder(self.module, "quant_model", self.device)
 
 
 def check_exact_classes(module):
