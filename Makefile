@@ -18,8 +18,8 @@ host-test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # The board's environment (numpy 1.26, no torch/onnx/onnxruntime/amd-quark), the wheel installed without the host
-# extras; the fake DPU replays what record.py recorded on the host; the board's recording is then compared with the
-# emulation on the host, as a board owner would do on a PC (tests/board_env/).
+# extras; the fake DPU replays what record.py recorded on the host; the board's recording is compared with the
+# emulation by the host's CLI, as a board owner would do on a PC (tests/board_env/).
 board-test: $(STAMP)
 	rm -rf build/wheel $(BOARD_VENV) $(BOARD_REC)
 	@echo "board-test: building the wheel and a board-like venv (numpy 1.26, no host extras)"
@@ -28,10 +28,8 @@ board-test: $(STAMP)
 	$(BOARD_VENV)/bin/python -m pip install --quiet -c tests/board_env/constraints.txt \
 		"$$(ls build/wheel/superpoint_dpu-*.whl)[eval]" pytest nbclient nbformat ipykernel
 	$(BIN)/python tests/board_env/record.py $(BOARD_REC)
-	cd build && SUPERPOINT_DPU_BOARD_ENV=$(CURDIR)/$(BOARD_REC) $(CURDIR)/$(BOARD_VENV)/bin/pytest -q \
-		-p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests/board_env
-	$(BIN)/superpoint-dpu board-check --compare $(BOARD_REC)/board_check_kv260.npz \
-		--int8 $(BOARD_REC)/superpoint_int8.onnx
+	cd build && SUPERPOINT_DPU_BOARD_ENV=$(CURDIR)/$(BOARD_REC) SUPERPOINT_DPU_HOST_CLI=$(CURDIR)/$(BIN)/superpoint-dpu \
+		$(CURDIR)/$(BOARD_VENV)/bin/pytest -q -p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests/board_env
 
 setup: $(STAMP)
 

@@ -73,7 +73,14 @@ def test_board_check_runs_on_the_fake_board_from_the_wheel(board, tmp_path):
     assert "not compared: give --int8" in proc.stdout and (tmp_path / "board_check.json").is_file()
     for placement in ("ps", "ps-sparse", "dpu"):
         assert any(line.startswith(placement + " ") for line in proc.stdout.splitlines())
-    (out / "board_check_kv260.npz").write_bytes((tmp_path / "board_check_kv260.npz").read_bytes())
+    recording = tmp_path / "board_check_kv260.npz"
+    host = os.environ.get("SUPERPOINT_DPU_HOST_CLI")
+    if host:  # back on the PC, where onnxruntime is: the board's recording against the emulation
+        compare = subprocess.run([host, "board-check", "--compare", str(recording), "--int8",
+                                  str(out / "superpoint_int8.onnx")], capture_output=True, text=True, timeout=600)
+        print(compare.stdout)
+        assert compare.returncode == 0, compare.stdout + compare.stderr
+        assert "semi  identical" in compare.stdout and "desc  identical" in compare.stdout
 
 
 @pytest.mark.parametrize("name", BOARD_NOTEBOOKS)
