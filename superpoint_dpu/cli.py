@@ -311,6 +311,14 @@ def cmd_inspect(args) -> int:
     return 0 if verdict is None or verdict.ok else 1
 
 
+def cmd_pairs_make(args) -> int:
+    from .evaluation.pairs import KINDS, format_pair_set, make_pairs
+
+    kinds = KINDS if args.kind == "both" else (args.kind,)
+    print(format_pair_set(make_pairs(args.images, args.out, args.per_image, args.seed, args.size, kinds)))
+    return 0
+
+
 def cmd_board_check(args) -> int:
     from .evaluation.board_check import (compare_recording, default_xmodel, format_board_check, format_diffs,
                                          run_board_check)
@@ -323,6 +331,14 @@ def cmd_board_check(args) -> int:
         print(f"{args.compare} (recorded on the board) against the emulation of {args.int8}:")
         print("\n".join(format_diffs(diffs)))
         return 0 if all(d.identical for d in diffs) else 1
+    from .runtime.choose import board_present
+
+    on_board, why = board_present()
+    if not on_board:
+        raise SuperPointDpuError(f"board-check runs on the board, and this is not one: {why}. On a PC, `superpoint-dpu "
+                                 "inspect X.xmodel --board kv260` runs the pre-checks, and `superpoint-dpu board-check "
+                                 "--compare RECORDING.npz --int8 MODEL_int8.onnx` compares a board's recording with "
+                                 "the emulation")
     result = run_board_check(args.xmodel or default_xmodel(), args.board, args.bitstream, args.frames,
                              args.max_frames, args.threads, args.int8, args.record, args.rounds, args.min_pass_s)
     print(format_board_check(result))
@@ -462,6 +478,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vai", help="the Vitis AI version of the board's overlay (default: 2.5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("pairs", help="homography pairs from photographs (HPatches layout)")
+    pairs = p.add_subparsers(dest="pairs_command", required=True)
+    m = pairs.add_parser("make", help="viewpoint and/or illumination pairs from single photographs, in the HPatches "
+                                      "layout that eval hpatches and fidelity --pairs read")
+    m.add_argument("images", type=Path, nargs="+", help="photographs, or folders searched recursively")
+    m.add_argument("--out", type=Path, required=True, help="the folder to write the sequences into")
+    m.add_argument("--per-image", type=int, default=5, help="views per photograph besides the reference (default 5)")
+    m.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
+    m.add_argument("--size", type=_size, default=(480, 640), help="HEIGHTxWIDTH of every view (default 480x640)")
+    m.add_argument("--kind", choices=("viewpoint", "illumination", "both"), default="viewpoint",
+                   help="viewpoint (random homographies), illumination (photometric changes, H = identity), or "
+                        "both (default viewpoint)")
+    m.set_defaults(func=cmd_pairs_make)
 
     p = sub.add_parser("board-check", help="acceptance run on the board: pre-checks, one and several runners, raw "
                                           "outputs recorded, bit-exactness against the emulation, Tables II/III")

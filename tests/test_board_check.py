@@ -73,3 +73,11 @@ def test_board_check_refuses_what_would_abort_on_the_board(board, tmp_path, caps
     assert main(["board-check", "--xmodel", str(wrong)]) == 2
     assert "0x101000056010407" in capsys.readouterr().err and vart.created == []
 
+
+
+def test_off_the_board_it_says_what_to_run_instead(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("importlib.util.find_spec", lambda name: None)
+    assert main(["board-check", "--xmodel", str(tmp_path / "x.xmodel")]) == 2
+    err = capsys.readouterr().err
+    assert "board-check runs on the board, and this is not one: pynq_dpu is not installed" in err
+    assert "--compare RECORDING.npz --int8 MODEL_int8.onnx" in err

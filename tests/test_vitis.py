@@ -243,9 +243,13 @@ def test_the_fake_behaves_as_the_2_5_source(nndct, tmp_path, capsys):
     """The fake's own rules, each from the file@v2.5 its docstring names."""
     import inspect as pyinspect
 
-    from pytorch_nndct.apis import TORCH_QUANTIZER_PARAMETERS, Inspector, torch_quantizer
+    from pytorch_nndct.apis import (INSPECT_PARAMETERS, QAT_PROCESSOR_PARAMETERS, TORCH_QUANTIZER_PARAMETERS,
+                                    Inspector, torch_quantizer)
 
     assert tuple(pyinspect.signature(torch_quantizer).parameters) == TORCH_QUANTIZER_PARAMETERS
+    assert tuple(pyinspect.signature(Inspector.inspect).parameters)[1:] == INSPECT_PARAMETERS
+    qat = pyinspect.signature(nndct.QatProcessor).parameters
+    assert tuple(qat) == QAT_PROCESSOR_PARAMETERS and qat["bitwidth"].default is pyinspect.Parameter.empty
     model = torch.nn.Sequential(torch.nn.Conv2d(1, 4, 3, padding=1), torch.nn.ReLU())
     x = torch.rand(1, 1, 16, 16)
     out = str(tmp_path)

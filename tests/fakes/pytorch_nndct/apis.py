@@ -14,6 +14,9 @@ from . import FT_PARAM, QUANT_INFO, Processor, QatProcessor, as_tuple, check_arg
 TORCH_QUANTIZER_PARAMETERS = ("quant_mode", "module", "input_args", "state_dict_file", "output_dir", "bitwidth",
                               "mix_bit", "device", "lstm", "app_deploy", "qat_proc", "custom_quant_ops",
                               "quant_config_file")
+INSPECT_PARAMETERS = ("module", "input_args", "device", "output_dir", "verbose_level", "image_format")
+# quant_aware_training.py@v2.5: bitwidth has no default there (3.0 gives it 8)
+QAT_PROCESSOR_PARAMETERS = ("model", "inputs", "bitwidth", "mix_bit", "device")
 # The DPU names the 2.5 target factory registers (hardware/inspector.py@v2.5 names its report after the DPU); a
 # fingerprint it does not register gets the name "<arch>_<16 hex digits>" (docs/TOOLCHAIN.md, the Inspector).
 DPU_NAMES = {0x101000016010407: "DPUCZDX8G_ISA1_B4096"}
