@@ -6,10 +6,14 @@
 * homography pairs: matches, matching precision @1/@3 px and homography correctness @3 px
   (corner error, EVALUATION.md) for FP32 and INT8 with each softmax placement;
 * a per-tensor sensitivity table (quantise one tensor at a time, the rest in float);
+* each INT8 placement against FP32 on the same pairs: the difference of prec@3, H@3 and the matches with
+  its 95 % interval from a paired bootstrap over sequences, and with ``bars`` a verdict (evaluation/paired.py).
+  This interval says how much the result would move on another set of pairs like these;
 * optionally the noise floor of the pair metrics: the pairs again, ``noise_repeats`` times, with
   every pixel moved by -1, 0 or +1 grey level (seeded). On a few pairs one pair decides H@3, and
   a change that small moves it for FP32 itself; the repeats say how far apart FP32 and INT8 are
-  beyond that (``noise_summary``).
+  beyond that (``noise_summary``). This measures the measurement's own jitter on these very pairs,
+  not the variation between pair sets, and so understates what another set of pairs would show.
 """
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Dict, List, Optional, Sequence
@@ -27,6 +31,7 @@ from ..runtime.postprocess import PLACEMENTS
 from ..runtime.preprocess import float_input, preprocess, quantize_input
 from ..runtime.tensors import dequantize
 from .detector_metrics import matching_metrics
+from .paired import PairedDifference, compare, format_differences
 
 
 
@@ -45,6 +50,7 @@ class FidelityReport:
     cells_evaluated: float = float("nan")
     sensitivity: List[Dict] = field(default_factory=list)
     noise: Dict[str, Dict[str, List[float]]] = field(default_factory=dict)  # config -> metric -> per repeat
+    paired: List[Dict] = field(default_factory=list)  # each INT8 placement against FP32, evaluation/paired.py
 
     def to_dict(self) -> Dict:
         return asdict(self)
@@ -84,11 +90,12 @@ def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
 
 def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=(), max_keypoints: int = 1000,
              sensitivity_images: int = 0, progress: bool = True, rounding: str = "dpu",
-             noise_repeats: int = 0) -> FidelityReport:
+             noise_repeats: int = 0, bars: Optional[Dict[str, float]] = None) -> FidelityReport:
     """The full report. ``images``: preprocessed-size arrays at the models' size; ``pairs``:
     HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode); ``rounding``
     of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even);
-    ``noise_repeats``: pair metrics again on that many grey-level-perturbed copies of the pairs."""
+    ``noise_repeats``: pair metrics again on that many grey-level-perturbed copies of the pairs; ``bars``:
+    the largest losses allowed ({"prec@3": 0.02, ...}), for a verdict per INT8 placement (evaluation/paired.py)."""
     if noise_repeats < 0:
         raise SuperPointDpuError(f"noise repeats must be 0 or more, got {noise_repeats}")
     fp32 = OnnxBackend(fp32_model)
@@ -127,6 +134,10 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
         cells_evaluated=float(np.mean(cells)))
     if pairs:
         report.pair_rows, report.pairs = pair_metrics(sp32, sp8, pairs, progress)
+        metrics = list(dict.fromkeys(list(PAIRED_METRICS) + list(bars or {})))
+        for config in report.pairs:
+            if config != "fp32":
+                report.paired += [d.to_dict() for d in compare(report.pair_rows, "fp32", config, metrics, bars)]
         for k in range(noise_repeats):
             rng = np.random.default_rng(k)
             _, means = pair_metrics(sp32, sp8, pairs, progress, lambda im: grey_level_noise(im, rng))
@@ -145,6 +156,7 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
 
 
 NOISE_METRICS = ("precision@3px", "homography@3px")
+PAIRED_METRICS = ("prec@3", "H@3", "matches")
 
 
 def grey_level_noise(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -197,6 +209,9 @@ def format_report(report: FidelityReport) -> str:
         for config, m in report.pairs.items():
             lines.append(f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>9.3f} {m['precision@3px']:>9.3f} "
                          f"{m['homography@3px']:>7.3f}")
+    if report.paired:
+        lines.append("INT8 against FP32 on the same pairs (paired bootstrap over sequences, evaluation/paired.py):")
+        lines += ["  " + line for line in format_differences([PairedDifference(**d) for d in report.paired])]
     if report.noise:
         lines += format_noise(report)
     if report.sensitivity:

@@ -191,9 +191,11 @@ def cmd_fidelity(args) -> int:
     size = OnnxBackend(args.int8).fixed_size
     images = [fit_to_size(read_image(p), *size)[0] for p in list_images(args.images)] if args.images else []
     pairs = list(load_pairs(args.pairs, size)) if args.pairs else []
+    from .evaluation.paired import parse_bar
+
     report = fidelity(args.fp32, args.int8, images, pairs, max_keypoints=args.max_keypoints,
                       sensitivity_images=args.sensitivity_images, rounding=args.rounding,
-                      noise_repeats=args.noise_repeats)
+                      noise_repeats=args.noise_repeats, bars=parse_bar(args.bar))
     print(format_report(report))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -203,6 +205,24 @@ def cmd_fidelity(args) -> int:
 
 def _eval_size(text: str):
     return "native" if text.strip().lower() == "native" else _size(text)
+
+
+def cmd_eval_compare(args) -> int:
+    from .evaluation.paired import METRICS, compare, format_differences, parse_bar, paired_rows
+    from .runtime.io import write_json_atomic
+
+    bars = parse_bar(args.bar)
+    rows, a, b = paired_rows(args.reports, args.a, args.b)
+    metrics = args.metrics or list(dict.fromkeys(["prec@3", "H@3", "matches", *bars]))
+    unknown = [m for m in metrics if m not in METRICS]
+    if unknown:
+        raise SuperPointDpuError(f"--metrics: unknown {', '.join(unknown)}; the metrics are {', '.join(METRICS)}")
+    diffs = compare(rows, a, b, metrics, bars, seed=args.seed)
+    print("\n".join(format_differences(diffs)))
+    if args.json:
+        write_json_atomic(args.json, [d.to_dict() for d in diffs])
+        print(f"wrote {args.json}")
+    return 0
 
 
 def cmd_eval_hpatches(args) -> int:
@@ -447,6 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-repeats", type=int, default=0, metavar="K",
                    help="evaluate the pairs K more times with every pixel moved by -1/0/+1 grey level, to show "
                         "how much the pair metrics move on their own (default 0)")
+    p.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03: a verdict "
+                                 "(within / outside / undecided) per INT8 placement from the paired intervals")
     p.add_argument("--json", type=Path)
     p.set_defaults(func=cmd_fidelity)
 
@@ -541,6 +563,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--means-only", action="store_true", help="print only the means (the JSON has every pair)")
     e.add_argument("--json", type=Path)
     e.set_defaults(func=cmd_eval_hpatches)
+    e = ev.add_parser("compare", help="two configurations on the same pairs: differences with paired bootstrap "
+                                      "intervals over sequences, and verdicts against a bar")
+    e.add_argument("reports", type=Path, nargs="+", help="one or two JSON reports of eval hpatches or fidelity")
+    e.add_argument("--a", required=True, help="the reference configuration (e.g. fp32, or 'torch ps'); with two "
+                                              "reports, taken from the first")
+    e.add_argument("--b", required=True, help="the configuration compared with it; with two reports, from the second")
+    e.add_argument("--metrics", nargs="+", help="metrics to compare (default prec@3 H@3 matches, and those of --bar)")
+    e.add_argument("--bar", help="largest losses allowed, e.g. prec@3=0.02,H@3=0.03")
+    e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    e.add_argument("--json", type=Path, help="write the differences as JSON")
+    e.set_defaults(func=cmd_eval_compare)
+
     e = ev.add_parser("vo", help="visual odometry (PnP with depth, or essential matrix) with APE/RPE against "
                                  "the ground truth; TUM trajectory, metrics JSON, plots")
     e.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt), rgb/ + depth/ + pose.txt (ICL-NUIM "

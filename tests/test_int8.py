@@ -174,8 +174,12 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
     from superpoint_dpu.evaluation.hpatches import load_pairs
 
     report = fidelity(int8_model.fp32_model, int8_model.model, pairs=list(load_pairs(BOAT, (H, W))),
-                      sensitivity_images=1, progress=False)
+                      sensitivity_images=1, progress=False, bars={"prec@3": 0.02, "H@3": 0.03})
     assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 dpu"}
+    paired = {(d["b"], d["metric"]): d for d in report.paired}
+    assert len(paired) == 9 and paired["int8 ps", "prec@3"]["sequences"] == 1
+    assert paired["int8 ps", "H@3"]["verdict"] in ("within", "outside", "undecided")
+    assert paired["int8 ps", "matches"]["bar"] is None
     assert report.pairs["int8 ps"] == report.pairs["int8 ps-sparse"]
     # INT8 keeps the matching precision of FP32 on the shipped pair (measured: 0.854 vs 0.796 at 120x160)
     for placement in ("int8 ps", "int8 dpu"):
@@ -183,7 +187,7 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
     assert -5 < report.tensors["semi"]["sqnr_db"] < 60
     assert report.sensitivity and {"tensor", "sqnr_semi_db", "desc_cosine"} <= set(report.sensitivity[0])
     text = format_report(report)
-    assert "int8 dpu" in text and "most harmful" in text
+    assert "int8 dpu" in text and "most harmful" in text and "int8 ps vs fp32: prec@3" in text
 
 
 def test_fidelity_noise_repeats_perturb_by_one_grey_level(int8_model):

@@ -1,0 +1,93 @@
+"""The paired cluster bootstrap and the verdicts, on cases with a known answer."""
+import numpy as np
+import pytest
+
+from superpoint_dpu.evaluation.paired import compare, parse_bar, verdict
+from superpoint_dpu.runtime.errors import ConfigError
+
+
+def _rows(values_a, values_b, per_sequence=1, key="precision@3px"):
+    return [{"pair": f"s{i // per_sequence}/1-{i % per_sequence + 2}", "fp32": {key: a, "matches": 10},
+             "int8": {key: b, "matches": 10}} for i, (a, b) in enumerate(zip(values_a, values_b))]
+
+
+def test_a_constant_shift_has_a_zero_width_interval():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.2, 0.6, 50)
+    (d,) = compare(_rows(a, a - 0.05), "fp32", "int8", ["prec@3"], {"prec@3": 0.02})
+    assert d.difference == pytest.approx(-0.05) and d.low == pytest.approx(-0.05) and d.high == pytest.approx(-0.05)
+    assert d.loss_bound == pytest.approx(0.05) and d.verdict == "outside" and d.sequences == 50
+
+
+def test_the_interval_of_independent_pairs_is_the_normal_one():
+    rng = np.random.default_rng(1)
+    n, sigma = 400, 0.1
+    a = rng.uniform(0.2, 0.6, n)
+    b = a + rng.normal(-0.02, sigma, n)
+    (d,) = compare(_rows(a, b), "fp32", "int8", ["prec@3"], resamples=4000)
+    diff = b - a
+    half = 1.96 * diff.std(ddof=1) / np.sqrt(n)
+    assert d.difference == pytest.approx(diff.mean())
+    assert (d.high - d.low) / 2 == pytest.approx(half, rel=0.1)
+    assert d.loss_bound == pytest.approx(-diff.mean() + 1.645 * diff.std(ddof=1) / np.sqrt(n), abs=0.003)
+
+
+def test_pairs_of_one_sequence_are_resampled_together():
+    rng = np.random.default_rng(2)
+    a = np.repeat(rng.uniform(0.2, 0.6, 80), 5)
+    b = a + np.repeat(rng.normal(0.0, 0.1, 80), 5)  # five identical pairs per sequence: 80 independent values
+    clustered = compare(_rows(a, b, per_sequence=5), "fp32", "int8", ["prec@3"])[0]
+    naive = compare(_rows(a, b, per_sequence=1), "fp32", "int8", ["prec@3"])[0]
+    once = compare(_rows(a[::5], b[::5]), "fp32", "int8", ["prec@3"])[0]
+    assert clustered.sequences == 80 and naive.sequences == 400
+    assert clustered.high - clustered.low == pytest.approx(once.high - once.low, rel=0.15)
+    assert clustered.high - clustered.low > 1.8 * (naive.high - naive.low)  # about sqrt(5) wider
+
+
+def test_pooled_precision_weights_pairs_by_their_matches():
+    rows = [{"pair": "a/1-2", "x": {"precision@3px": 1.0, "matches": 90}, "y": {"precision@3px": 1.0, "matches": 10}},
+            {"pair": "b/1-2", "x": {"precision@3px": 0.0, "matches": 10}, "y": {"precision@3px": 0.0, "matches": 90}}]
+    pooled, mean = compare(rows, "x", "y", ["pooled-prec@3", "prec@3"])
+    assert (pooled.value_a, pooled.value_b) == (pytest.approx(0.9), pytest.approx(0.1))
+    assert mean.value_a == mean.value_b == 0.5 and mean.difference == 0
+
+
+def test_verdicts_and_bars():
+    assert verdict(0.001, 0.015, 0.02) == "within"
+    assert verdict(0.025, 0.04, 0.02) == "outside"
+    assert verdict(0.01, 0.03, 0.02) == "undecided"
+    assert parse_bar("prec@3=0.02, H@3=0.03") == {"prec@3": 0.02, "H@3": 0.03}
+    with pytest.raises(ConfigError, match="unknown metric 'prec'"):
+        parse_bar("prec=0.02")
+    with pytest.raises(ConfigError, match="METRIC=LOSS"):
+        parse_bar("H@3=high")
+    with pytest.raises(ConfigError, match="no configuration 'int4'"):
+        compare(_rows([0.1], [0.2]), "fp32", "int4")
+
+
+def test_the_evaluation_end_to_end_on_three_images(tmp_path, int8_model, weights_path, capsys):
+    """The pipeline of the held-out evaluation in small: pairs made from three bundled images, eval hpatches for
+    FP32 and INT8 (one run each), then eval compare with a bar."""
+    import json
+
+    from conftest import BOAT, DATA, INT8_SIZE
+    from superpoint_dpu.cli import main
+
+    images = [BOAT / "1.png", sorted((DATA / "tum_fr2_desk").glob("*.png"))[0], DATA / "icl_nuim_tum" / "rgb"]
+    h, w = INT8_SIZE
+    size = f"{h}x{w}"
+    pairs = tmp_path / "pairs"
+    assert main(["pairs", "make", *map(str, images[:2]), str(sorted(images[2].glob("*.png"))[0]), "--out",
+                 str(pairs), "--per-image", "2", "--size", size, "--kind", "both"]) == 0
+    assert "wrote 12 pairs in 6 sequences" in capsys.readouterr().out
+    for name, extra in (("fp32", ["--backend", "torch", "--weights", str(weights_path)]),
+                        ("int8", ["--backend", "int8", "--model", str(int8_model.model)])):
+        assert main(["eval", "hpatches", str(pairs), *extra, "--size", size, "--means-only", "--json",
+                     str(tmp_path / f"{name}.json")]) == 0
+    capsys.readouterr()
+    assert main(["eval", "compare", str(tmp_path / "fp32.json"), str(tmp_path / "int8.json"), "--a", "torch ps",
+                 "--b", "int8 ps", "--bar", "prec@3=0.02,H@3=0.03", "--json", str(tmp_path / "cmp.json")]) == 0
+    out = capsys.readouterr().out
+    assert "int8 ps vs torch ps: prec@3" in out and "(95 %, 6 sequences, 12 pairs)" in out
+    verdicts = {d["metric"]: d["verdict"] for d in json.loads((tmp_path / "cmp.json").read_text())}
+    assert set(verdicts) == {"prec@3", "H@3", "matches"} and verdicts["prec@3"] in ("within", "outside", "undecided")
