@@ -10,13 +10,16 @@ Resize modes (EVALUATION.md): ``fit`` to HxW (aspect ratio kept, centre crop, H 
 default, 480x640 or the size of a fixed-size model) or ``native`` (as stored; the pipeline crops
 to multiples of 8 and keeps the offset, so H is unchanged).
 """
+import json
 import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 from tqdm import tqdm
 
 from ..runtime.errors import ConfigError
+from ..runtime.io import write_json_atomic
 from ..runtime.postprocess import PLACEMENTS
 from .detector_metrics import CORRECTNESS_THRESHOLDS, aggregate, pair_metrics
 from .hpatches import list_pairs, load_pair
@@ -79,10 +82,45 @@ def resolve_size(requested: Size, fixed: Optional[Tuple[int, int]]) -> Optional[
     return height, width
 
 
+def _stem(pair: str) -> str:
+    """The sequence of a pair without an HPatches kind prefix: i_X and v_X share their reference image."""
+    sequence = pair.rsplit("/", 1)[0]
+    return sequence[2:] if sequence[:2] in SUBSETS else sequence
+
+
+def _image_key(image) -> str:
+    import hashlib
+
+    return hashlib.sha1(image.tobytes() + str(image.shape).encode()).hexdigest()
+
+
+def _open_cache(cache, settings: Dict) -> Optional[Path]:
+    """The per-pair cache folder for these settings; ConfigError when it holds another run's rows."""
+    if cache is None:
+        return None
+    cache = Path(cache)
+    meta = cache / "settings.json"
+    if meta.is_file():
+        saved = json.loads(meta.read_text())
+        if saved != settings:
+            changed = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
+            raise ConfigError(f"the cache {cache} holds rows of another run (different {', '.join(changed)}); "
+                              "remove it, or give another --cache")
+    else:
+        write_json_atomic(meta, settings)
+    return cache
+
+
 def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size = None, top_k: int = 1000,
-                      epsilon: float = 3.0, progress: bool = True, model: Optional[str] = None) -> HpatchesReport:
+                      epsilon: float = 3.0, progress: bool = True, model: Optional[str] = None,
+                      cache=None) -> HpatchesReport:
     """Score ``sp`` (a SuperPoint pipeline; set max_keypoints=None so that the top-k comes after the
-    shared-points filter) on every pair under ``root`` for each placement."""
+    shared-points filter) on every pair under ``root`` for each placement.
+
+    One backend run per image serves every placement, and a sequence's reference image is run once (its
+    features are reused for every pair of the sequence, and for any other sequence with the same image).
+    With ``cache`` (a folder) every pair's row is written there atomically as it is done, and a run that was
+    interrupted takes up where it stopped."""
     placements = list(dict.fromkeys(placements))
     bad = [p for p in placements if p not in PLACEMENTS]
     if not placements or bad:
@@ -93,19 +131,39 @@ def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size 
         raise ConfigError(f"the correctness distance epsilon must be positive, got {epsilon}")
     fit = resolve_size(size, getattr(sp.backend, "fixed_size", None))
     backend = getattr(sp.backend, "name", type(sp.backend).__name__)
-    configs = [f"{backend} {p}" for p in placements]
+    if getattr(sp, "has_placements", True):
+        configs = [f"{backend} {p}" for p in placements]
+    else:  # an anchor detector (evaluation/anchors.py): one configuration, named after it
+        placements, configs = placements[:1], [backend]
     entries = list_pairs(root)
     report = HpatchesReport(str(root), backend, model, "native" if fit is None else "fit",
                             None if fit is None else list(fit), top_k, float(epsilon), configs)
-    for entry in tqdm(entries, desc="hpatches", unit="pair", disable=not progress):
+    cache = _open_cache(cache, {"root": str(Path(root).resolve()), "configurations": configs, "model": model,
+                                "size": None if fit is None else list(fit), "top_k": top_k, "epsilon": epsilon})
+    references: Dict[str, dict] = {}
+    # Run the sequences that share a reference image (i_X and v_X of pairs make) one after the other.
+    order = sorted(range(len(entries)), key=lambda i: (_stem(entries[i][0]), i))
+    rows: Dict[int, dict] = {}
+    for index in tqdm(order, desc="hpatches", unit="pair", disable=not progress):
+        entry = entries[index]
+        cached = None if cache is None else cache / (entry[0].replace("/", "__") + ".json")
+        if cached is not None and cached.is_file():
+            rows[index] = json.loads(cached.read_text())
+            continue
         pair = load_pair(entry, fit)
         size1, size2 = pair.image1.shape[:2], pair.image2.shape[:2]
-        feats1 = sp.detect_placements(pair.image1, placements)
+        key = _image_key(pair.image1)
+        if key not in references:
+            references = {key: sp.detect_placements(pair.image1, placements)}  # pairs come sequence by sequence
+        feats1 = references[key]
         feats2 = sp.detect_placements(pair.image2, placements)
         row = {"pair": pair.name, "size1": list(size1), "size2": list(size2)}
         for config, p in zip(configs, placements):
             row[config] = pair_metrics(feats1[p], feats2[p], pair.h, size1, size2, top_k, epsilon)
-        report.rows.append(row)
+        if cached is not None:
+            write_json_atomic(cached, _finite(row))
+        rows[index] = row
+    report.rows = [rows[i] for i in range(len(entries))]
     report.means = {c: aggregate([r[c] for r in report.rows], epsilon) for c in configs}
     for prefix, subset in SUBSETS.items():
         rows = [r for r in report.rows if r["pair"].startswith(prefix)]

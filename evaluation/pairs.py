@@ -268,5 +268,5 @@ def format_pair_set(result: PairSet) -> str:
                      f"rotation {min(v['rotation_deg'] for v in view):+.1f} to "
                      f"{max(v['rotation_deg'] for v in view):+.1f} deg, overlap "
                      f"{min(v['overlap'] for v in view):.2f}-{max(v['overlap'] for v in view):.2f}")
-    lines.append(f"evaluate with: superpoint-dpu eval hpatches --pairs {result.out}")
+    lines.append(f"evaluate with: superpoint-dpu eval hpatches {result.out}")
     return "\n".join(lines)

@@ -236,9 +236,14 @@ def cmd_eval_hpatches(args) -> int:
         print(f"INT8 model: {args.model} (calibrated on the bundled TUM frames)")
     placements = list(dict.fromkeys(args.softmax))
     primary = "dpu" if "dpu" in placements else placements[0]
-    sp = _pipeline(argparse.Namespace(**{**vars(args), "softmax": primary}))
+    if args.detector:
+        from .evaluation.anchors import OpenCvDetector
+
+        sp = OpenCvDetector(args.detector, args.max_keypoints or None)
+    else:
+        sp = _pipeline(argparse.Namespace(**{**vars(args), "softmax": primary}))
     report = evaluate_hpatches(sp, args.pairs, placements, size=args.size, top_k=args.top_k, epsilon=args.epsilon,
-                               model=str(args.model) if args.model else None)
+                               model=str(args.model) if args.model else None, cache=args.cache)
     print(format_report(report, per_pair=not args.means_only))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -561,6 +566,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--top-k", type=int, default=1000, help="best shared points per image (default 1000)")
     e.add_argument("--epsilon", type=float, default=3.0, help="correctness distance in pixels (default 3)")
     e.add_argument("--means-only", action="store_true", help="print only the means (the JSON has every pair)")
+    e.add_argument("--cache", type=Path, help="a folder for every pair's result, written as it is done: an "
+                                              "interrupted run started again with the same --cache resumes")
+    e.add_argument("--detector", choices=("sift", "orb"), help="an OpenCV detector instead of SuperPoint, through "
+                                                              "the same pairs, matching and metrics (an anchor row)")
     e.add_argument("--json", type=Path)
     e.set_defaults(func=cmd_eval_hpatches)
     e = ev.add_parser("compare", help="two configurations on the same pairs: differences with paired bootstrap "

@@ -220,3 +220,61 @@ def test_cli_writes_strict_json_and_refuses_bad_options(tmp_path, capsys, weight
     assert "dpu" in capsys.readouterr().err
     assert main(["eval", "hpatches", str(root), "--size", "250x320"]) == 2
     assert "multiples of 8" in capsys.readouterr().err
+
+
+class _Counting:
+    """An anchor detector that counts its detections."""
+
+    def __init__(self, kind="sift"):
+        from superpoint_dpu.evaluation.anchors import OpenCvDetector
+
+        self.inner = OpenCvDetector(kind, 500)
+        self.backend = self.inner
+        self.has_placements = False
+        self.calls = 0
+
+    def detect_placements(self, image, placements):
+        self.calls += 1
+        return self.inner.detect_placements(image, placements)
+
+
+def _sequences(tmp_path):
+    from superpoint_dpu.evaluation.pairs import make_pairs
+
+    photo = read_image(BOAT / "1.png")
+    cv2.imwrite(str(tmp_path / "boat.png"), photo)
+    make_pairs([tmp_path / "boat.png"], tmp_path / "pairs", per_image=3, seed=0, size=(240, 320),
+               kinds=("viewpoint", "illumination"), progress=False)
+    return tmp_path / "pairs"
+
+
+def test_sift_and_orb_anchor_rows_go_through_the_same_metrics(tmp_path):
+    from superpoint_dpu.evaluation.anchors import OpenCvDetector
+
+    root = _sequences(tmp_path)
+    for kind in ("sift", "orb"):
+        report = evaluate_hpatches(OpenCvDetector(kind, 1000), root, size=(240, 320), progress=False)
+        assert report.configurations == [kind] and len(report.rows) == 6
+        assert report.subsets["illumination"][kind]["homography@3px"] == 1.0  # H = identity, photometry only
+        assert report.means[kind]["homography@3px"] >= 0.5
+    bits = np.random.default_rng(0).integers(0, 256, size=(20, 32), dtype=np.uint8)
+    signs = np.unpackbits(bits, axis=1).astype(np.float32) * 2 - 1
+    unit = signs / np.linalg.norm(signs, axis=1, keepdims=True)
+    hamming = np.unpackbits(bits[:, None, :] ^ bits[None, :, :], axis=2).sum(-1)
+    l2 = ((unit[:, None, :] - unit[None, :, :]) ** 2).sum(-1)
+    np.testing.assert_allclose(l2, 4.0 * hamming / 256, atol=1e-5)  # the L2 order is the Hamming order
+
+
+def test_a_reference_runs_once_and_an_interrupted_run_resumes(tmp_path, monkeypatch):
+    root = _sequences(tmp_path)
+    counting = _Counting()
+    full = evaluate_hpatches(counting, root, size=(240, 320), progress=False, cache=tmp_path / "cache")
+    assert counting.calls == 1 + 6  # v_boat and i_boat share their reference image: one run, then six views
+    assert len(list((tmp_path / "cache").glob("*__1-*.json"))) == 6
+    for path in sorted((tmp_path / "cache").glob("v_boat__*.json"))[1:]:
+        path.unlink()  # as if interrupted after three pairs
+    again = _Counting()
+    resumed = evaluate_hpatches(again, root, size=(240, 320), progress=False, cache=tmp_path / "cache")
+    assert again.calls == 1 + 2 and json.dumps(resumed.to_dict()) == json.dumps(full.to_dict())
+    with pytest.raises(ConfigError, match="holds rows of another run.*top_k"):
+        evaluate_hpatches(_Counting(), root, size=(240, 320), top_k=10, progress=False, cache=tmp_path / "cache")
