@@ -41,7 +41,7 @@ import weakref
 
 import numpy as np
 
-from xir import FakeAbort, Subgraph  # noqa: F401  (FakeAbort is this module's too, as tests use it)
+from xir import FakeAbort  # noqa: F401  (FakeAbort is this module's too, as tests use it)
 
 network = None
 perturb = None  # (tensor name, flat index, delta)
