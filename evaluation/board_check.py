@@ -116,6 +116,17 @@ def load_frames(folders: Sequence[PathLike], size, max_frames: int) -> List[tupl
     return [(str(p), fit_to_size(read_image(p), *size)[0]) for p in paths]
 
 
+def encode_frames(sp, images) -> List[np.ndarray]:
+    """The int8 backend inputs of (name, image) frames, prepared once by the pipeline's own preprocessing."""
+    inputs = []
+    for name, image in images:
+        x = sp.prepare(image).x
+        if x is None:
+            raise ConfigError(f"frame {name} is constant: the network is not run on it; give frames with content")
+        inputs.append(x)
+    return inputs
+
+
 def record_runs(backend, inputs: List[np.ndarray]) -> Dict[str, np.ndarray]:
     """The backend's raw heads for each int8 input [1, H, W, 1], stacked: {"input", "semi", "desc"}."""
     outs = [backend.run(x) for x in inputs]
@@ -237,7 +248,7 @@ def run_board_check(xmodel: PathLike, board: Optional[str] = None, bitstream: Op
     folders = list(frames) if frames else [sample_path(name) for name in DEFAULT_FRAMES]
     images = load_frames(folders, size, max_frames)
     sp = SuperPoint(single)
-    inputs = [sp.encode(fit) for fit in (sp.prepare(image).pre.image for _, image in images)]
+    inputs = encode_frames(sp, images)
     t0 = time.perf_counter()
     runs = record_runs(single, inputs)
     one_ms = 1e3 * (time.perf_counter() - t0) / len(inputs)

@@ -82,6 +82,15 @@ def resolve_size(requested: Size, fixed: Optional[Tuple[int, int]]) -> Optional[
     return height, width
 
 
+def _unfinite(value):
+    """The inverse of _finite for a cached row: null back to NaN (no correct detection, no homography)."""
+    if isinstance(value, dict):
+        return {k: _unfinite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_unfinite(v) for v in value]
+    return float("nan") if value is None else value
+
+
 def _stem(pair: str) -> str:
     """The sequence of a pair without an HPatches kind prefix: i_X and v_X share their reference image."""
     sequence = pair.rsplit("/", 1)[0]
@@ -148,7 +157,7 @@ def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size 
         entry = entries[index]
         cached = None if cache is None else cache / (entry[0].replace("/", "__") + ".json")
         if cached is not None and cached.is_file():
-            rows[index] = json.loads(cached.read_text())
+            rows[index] = _unfinite(json.loads(cached.read_text()))
             continue
         pair = load_pair(entry, fit)
         size1, size2 = pair.image1.shape[:2], pair.image2.shape[:2]

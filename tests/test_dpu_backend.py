@@ -126,7 +126,7 @@ def test_extra_runners_keep_their_graph_alive(fakes, emulation, tmp_path):
     x = _x(emulation)
     for _ in range(3):  # the slots come round: both runners run
         np.testing.assert_array_equal(dpu.run(x)["semi"], emulation.run(x)["semi"])
-    assert [r.calls for r in vart.created] == [2, 1] or sorted(r.calls for r in vart.created) == [1, 2]
+    assert sorted(r.calls for r in vart.created) == [1, 2]
 
 
 def test_a_second_model_on_the_same_overlay_leaves_the_first_running(fakes, emulation, tmp_path):

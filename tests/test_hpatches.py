@@ -276,5 +276,6 @@ def test_a_reference_runs_once_and_an_interrupted_run_resumes(tmp_path, monkeypa
     again = _Counting()
     resumed = evaluate_hpatches(again, root, size=(240, 320), progress=False, cache=tmp_path / "cache")
     assert again.calls == 1 + 2 and json.dumps(resumed.to_dict()) == json.dumps(full.to_dict())
+    assert format_report(resumed) == format_report(full)  # per-pair lines too, NaN where undefined
     with pytest.raises(ConfigError, match="holds rows of another run.*top_k"):
         evaluate_hpatches(_Counting(), root, size=(240, 320), top_k=10, progress=False, cache=tmp_path / "cache")

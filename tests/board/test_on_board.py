@@ -80,7 +80,7 @@ def test_the_xmodel_passes_the_prechecks(xmodel):
 
 
 def test_one_runner_and_several_give_the_same_outputs(xmodel, overlay):
-    from superpoint_dpu.evaluation.board_check import _threaded, load_frames, record_runs
+    from superpoint_dpu.evaluation.board_check import _threaded, encode_frames, load_frames, record_runs
     from superpoint_dpu.evaluation.data import sample_path
     from superpoint_dpu.runtime.dpu import DpuBackend
     from superpoint_dpu.runtime.pipeline import SuperPoint
@@ -88,8 +88,7 @@ def test_one_runner_and_several_give_the_same_outputs(xmodel, overlay):
     one = DpuBackend(xmodel, overlay=overlay)
     four = DpuBackend(xmodel, overlay=overlay, threads=4)
     sp = SuperPoint(one)
-    inputs = [sp.encode(sp.prepare(image).pre.image) for _, image in
-              load_frames([sample_path("tum_fr2_desk")], one.fixed_size, 4)]
+    inputs = encode_frames(sp, load_frames([sample_path("tum_fr2_desk")], one.fixed_size, 4))
     serial = record_runs(one, inputs)
     threaded, _ = _threaded(four, inputs * 3, 4)
     for k, out in enumerate(threaded):
