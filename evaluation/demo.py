@@ -22,14 +22,17 @@ RUNS = (("torch", "ps"), ("onnx", "ps"), ("onnx", "ps-sparse"), ("int8", "ps"), 
 
 
 def cached_int8_model(weights, height: int, width: int, progress: bool = True) -> Path:
-    """The INT8 model of ``weights`` at HxW, quantised on the bundled TUM frames (cached)."""
+    """The INT8 model of ``weights`` at HxW, quantised on the bundled TUM frames with the default recipe
+    (cached; the key holds the weights and the recipe, so a changed default quantises again)."""
     import hashlib
+    from dataclasses import asdict
 
     from ..models.weights import cache_dir, resolve_weights, sha256_of
-    from ..quantize.ptq import quantize_superpoint
+    from ..quantize.ptq import PtqConfig, quantize_superpoint
 
     path, _ = resolve_weights(weights)
-    digest = hashlib.sha256(sha256_of(path).encode()).hexdigest()[:16]
+    recipe = repr(sorted(asdict(PtqConfig()).items()))
+    digest = hashlib.sha256((sha256_of(path) + recipe).encode()).hexdigest()[:16]
     target = cache_dir() / "int8" / f"superpoint-{digest}-{height}x{width}_int8.onnx"
     if not target.is_file() or not target.with_name(target.stem + "_fp32.onnx").is_file():
         if progress:

@@ -32,6 +32,7 @@ from ..runtime.preprocess import float_input, preprocess, quantize_input
 from ..runtime.tensors import dequantize
 from .detector_metrics import matching_metrics
 from .paired import PairedDifference, compare, format_differences
+from .stages import format_stages, nearest_distances
 
 
 
@@ -51,19 +52,10 @@ class FidelityReport:
     sensitivity: List[Dict] = field(default_factory=list)
     noise: Dict[str, Dict[str, List[float]]] = field(default_factory=dict)  # config -> metric -> per repeat
     paired: List[Dict] = field(default_factory=list)  # each INT8 placement against FP32, evaluation/paired.py
+    stages: Dict = field(default_factory=dict)  # where the keypoints go, evaluation/stages.py
 
     def to_dict(self) -> Dict:
         return asdict(self)
-
-
-def nearest_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """For each point of a, the distance to the nearest point of b (inf if b is empty)."""
-    if len(a) == 0:
-        return np.zeros(0)
-    if len(b) == 0:
-        return np.full(len(a), np.inf)
-    d = np.sqrt(((a[:, None, :].astype(np.float64) - b[None, :, :]) ** 2).sum(-1))
-    return d.min(axis=1)
 
 
 def tensor_fidelity(fp32: OnnxBackend, int8: EmulationBackend, images: Sequence[np.ndarray]) -> Dict:
@@ -90,12 +82,14 @@ def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
 
 def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=(), max_keypoints: int = 1000,
              sensitivity_images: int = 0, progress: bool = True, rounding: str = "dpu",
-             noise_repeats: int = 0, bars: Optional[Dict[str, float]] = None) -> FidelityReport:
+             noise_repeats: int = 0, bars: Optional[Dict[str, float]] = None,
+             stages: bool = False) -> FidelityReport:
     """The full report. ``images``: preprocessed-size arrays at the models' size; ``pairs``:
     HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode); ``rounding``
     of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even);
     ``noise_repeats``: pair metrics again on that many grey-level-perturbed copies of the pairs; ``bars``:
-    the largest losses allowed ({"prec@3": 0.02, ...}), for a verdict per INT8 placement (evaluation/paired.py)."""
+    the largest losses allowed ({"prec@3": 0.02, ...}), for a verdict per INT8 placement (evaluation/paired.py);
+    ``stages``: the stage table of evaluation/stages.py (its per-tensor rows on ``sensitivity_images`` images)."""
     if noise_repeats < 0:
         raise SuperPointDpuError(f"noise repeats must be 0 or more, got {noise_repeats}")
     fp32 = OnnxBackend(fp32_model)
@@ -152,6 +146,14 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
         quantized = check_dpu_quantization(onnx.load(str(int8_model)))
         rows = sensitivity_table(fp32_model, quantized, np.stack(pre_images[:sensitivity_images]), progress)
         report.sensitivity = [r.to_dict() for r in rows]
+    if stages:
+        from ..quantize.ptq import check_dpu_quantization
+        from .stages import stage_report
+        import onnx
+
+        quantized = check_dpu_quantization(onnx.load(str(int8_model)))
+        report.stages = stage_report(fp32_model, int8_model, quantized, pre_images,
+                                     per_tensor_images=sensitivity_images, progress=progress).to_dict()
     return report
 
 
@@ -214,6 +216,11 @@ def format_report(report: FidelityReport) -> str:
         lines += ["  " + line for line in format_differences([PairedDifference(**d) for d in report.paired])]
     if report.noise:
         lines += format_noise(report)
+    if report.stages:
+        from .stages import StageReport, StageRow
+
+        stages = dict(report.stages, rows=[StageRow(**r) for r in report.stages["rows"]])
+        lines.append(format_stages(StageReport(**stages)))
     if report.sensitivity:
         from ..quantize.sensitivity import Sensitivity, format_table
 

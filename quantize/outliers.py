@@ -14,9 +14,8 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from ..runtime.fixed_point import SHIFT_CUT_RANGE
 from .ptq import QuantizationError, _values, graph_index
-
-SHIFT_CUT_RANGE = (0, 16)
 
 
 def _scale_inits(model) -> Dict[str, List[str]]:

@@ -45,6 +45,7 @@ class PtqConfig:
     seed: int = 0
     border_ring: int = 1  # outlier-aware fix points of the H/8 tensors ignore this many border cells; 0: off
     ring_strides: tuple = (8,)
+    bias_correction: bool = True  # per-channel mean outputs made equal to FP32's (quantize/bias_correction.py)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -134,6 +135,12 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
                 "outlier-aware fix point: " + line for line in apply_interior_fix_points(
                     fp32_path, tmp, calibration.images, config.border_ring, config.ring_strides)]
         model = onnx.load(tmp)
+        if config.bias_correction:
+            from .bias_correction import correct_biases
+
+            rewrites = list(rewrites or []) + ["bias correction: " + line for line in correct_biases(
+                onnx.load(str(fp32_path)), model, calibration.images)]
+            onnx.save(model, tmp)
         tensors = check_dpu_quantization(model)
         os.replace(tmp, out_path)
     except QuantizationError:

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..models.deployable import BACKBONE, HEADS, POOL_AFTER
 from ..runtime.errors import ConfigError, WeightsError
+from ..runtime.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
 from ..runtime.io import write_bytes_atomic
 
 CHECKPOINT_KIND = "superpoint-dpu-qat"
@@ -41,8 +42,6 @@ UNITS = BACKBONE + (HEADS[0][0], HEADS[1][0])  # conv -> ReLU [-> affine]
 ALL_CONVS = UNITS + LAST_CONVS
 HEAD_OUTPUT = {"convPb": "semi", "convDb": "desc"}
 VARIANTS = ("8", "4", "3", "4-2-4")
-SHIFT_CUT = (0, 16)
-SHIFT_BIAS_MAX = 15
 MIN_BITS, MAX_BITS = 2, 8
 
 
@@ -288,16 +287,16 @@ def enforce_shift_limits(model) -> List[str]:
     moved = []
     for weight, bias, act_in, act_out in conv_links(model.affine_names):
         cut = fps[weight] + fps[act_in] - fps[act_out]
-        if not SHIFT_CUT[0] <= cut <= SHIFT_CUT[1]:
-            new = min(max(cut, SHIFT_CUT[0]), SHIFT_CUT[1]) + fps[act_out] - fps[act_in]
+        if not SHIFT_CUT_RANGE[0] <= cut <= SHIFT_CUT_RANGE[1]:
+            new = min(max(cut, SHIFT_CUT_RANGE[0]), SHIFT_CUT_RANGE[1]) + fps[act_out] - fps[act_in]
             moved.append(f"{weight}: fix point {fps[weight]} -> {new} (shift_cut {cut})")
             fps[weight] = new
             model.set_fix_point(weight, new)
             cut = fps[weight] + fps[act_in] - fps[act_out]
         shift_bias = fps[weight] + fps[act_in] - fps[bias]
-        low = min(0, cut - SHIFT_CUT[1])
-        if not low <= shift_bias <= SHIFT_BIAS_MAX:
-            new = fps[weight] + fps[act_in] - min(max(shift_bias, low), SHIFT_BIAS_MAX)
+        low, high = shift_bias_range(cut)
+        if not low <= shift_bias <= high:
+            new = fps[weight] + fps[act_in] - min(max(shift_bias, low), high)
             moved.append(f"{bias}: fix point {fps[bias]} -> {new} (shift_bias {shift_bias})")
             fps[bias] = new
             model.set_fix_point(bias, new)

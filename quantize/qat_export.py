@@ -22,6 +22,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from ..runtime.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
 from ..runtime.io import write_bytes_atomic, write_json_atomic
 from .ptq import QuantizationError, check_dpu_quantization
 from .qat import ALL_CONVS, HEAD_OUTPUT, load_qat_model, shift_report
@@ -340,7 +341,8 @@ def export_qat(checkpoint, out_dir, height: int, width: int, weights=None, qonnx
     model, payload = load_qat_model(checkpoint)
     model = model.cpu().eval()
     for row in shift_report(model) if model.spec.dpu else []:
-        if not (0 <= row["shift_cut"] <= 16 and min(0, row["shift_cut"] - 16) <= row["shift_bias"] <= 15):
+        low, high = shift_bias_range(row["shift_cut"])
+        if not (SHIFT_CUT_RANGE[0] <= row["shift_cut"] <= SHIFT_CUT_RANGE[1] and low <= row["shift_bias"] <= high):
             raise QuantizationError(f"{row['conv']}: shift_cut {row['shift_cut']} / shift_bias {row['shift_bias']} "
                                     f"outside the DPU's limits; the checkpoint was not trained by quantize/qat.py")
     out_dir = Path(out_dir)

@@ -86,13 +86,32 @@ def _with_one_quantized(model, tensor: QuantizedTensor):
     return m
 
 
-def _run(model_proto, images: np.ndarray):
+def with_quantized(model, tensors: Sequence[QuantizedTensor]):
+    """``model`` with each of ``tensors`` on its int8 grid (the ones it lacks skipped); ``model`` itself if none."""
+    for tensor in tensors:
+        variant = _with_one_quantized(model, tensor)
+        model = model if variant is None else variant
+    return model
+
+
+def _session(model_proto):
     import onnxruntime as ort
 
     from ..runtime.emulation import with_dpu_rounding
 
     model_proto = with_dpu_rounding(model_proto)  # the DPU's half-up rounding, as in the emulation
-    session = ort.InferenceSession(model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+
+
+def heads_session(model_proto):
+    """A function image [H, W] -> semi [1, 65, H/8, W/8] (float) of the ONNX ``model_proto``."""
+    session = _session(model_proto)
+    name = session.get_inputs()[0].name
+    return lambda image: session.run(["semi"], {name: image[None, None]})[0]
+
+
+def _run(model_proto, images: np.ndarray):
+    session = _session(model_proto)
     name = session.get_inputs()[0].name
     return [session.run(["semi", "desc"], {name: im[None, None]}) for im in images]
 

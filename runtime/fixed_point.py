@@ -9,6 +9,15 @@ real = q * 2**-fix_point, q int8 in [-128, 127]. Rounding modes as in XIR:
 import numpy as np
 
 ROUND_MODES = ("DPU_ROUND", "STD_ROUND", "PY3_ROUND")
+# The DPU's shifts per conv (docs/TOOLCHAIN.md): shift_cut = fp_w + fp_in - fp_out in [0, 16];
+# shift_bias = fp_w + fp_in - fp_bias in [min(0, shift_cut - 16), 15].
+SHIFT_CUT_RANGE = (0, 16)
+SHIFT_BIAS_MAX = 15
+
+
+def shift_bias_range(shift_cut: int):
+    """(lowest, highest) shift_bias the DPU allows for a conv with this shift_cut."""
+    return min(0, shift_cut - SHIFT_CUT_RANGE[1]), SHIFT_BIAS_MAX
 
 
 def round_fixed(x: np.ndarray, mode: str = "DPU_ROUND") -> np.ndarray:

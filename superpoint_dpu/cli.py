@@ -171,7 +171,7 @@ def cmd_quantize(args) -> int:
     from .quantize.ptq import PtqConfig, format_report, quantize_superpoint
 
     config = PtqConfig(method=args.method, algorithm=args.algorithm, iterations=args.iterations, seed=args.seed,
-                       border_ring=args.border_ring)
+                       border_ring=args.border_ring, bias_correction=not args.no_bias_correction)
     report = quantize_superpoint(args.images, args.height, args.width, args.out, weights=args.weights,
                                  fp32_path=args.fp32, config=config, num_images=args.num_images,
                                  equalization=not args.no_equalization, verbose=args.verbose)
@@ -195,7 +195,7 @@ def cmd_fidelity(args) -> int:
 
     report = fidelity(args.fp32, args.int8, images, pairs, max_keypoints=args.max_keypoints,
                       sensitivity_images=args.sensitivity_images, rounding=args.rounding,
-                      noise_repeats=args.noise_repeats, bars=parse_bar(args.bar))
+                      noise_repeats=args.noise_repeats, bars=parse_bar(args.bar), stages=args.stages)
     print(format_report(report))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -456,6 +456,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-equalization", action="store_true", help="skip the three-way equalisation")
     p.add_argument("--border-ring", type=int, default=1,
                    help="outlier-aware fix points of the H/8 tensors ignore this many border cells (0: off)")
+    p.add_argument("--no-bias-correction", action="store_true",
+                   help="skip the empirical bias correction (each conv's per-channel mean output made FP32's)")
     p.add_argument("--verbose", action="store_true", help="show amd-quark's own log")
     p.set_defaults(func=cmd_quantize)
 
@@ -474,6 +476,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "how much the pair metrics move on their own (default 0)")
     p.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03: a verdict "
                                  "(within / outside / undecided) per INT8 placement from the paired intervals")
+    p.add_argument("--stages", action="store_true",
+                   help="where the keypoints go: FP32 keypoints kept with each quantisation stage alone (input, "
+                        "weights, activations, semi), why each lost point is lost, and per tensor on "
+                        "--sensitivity-images images")
     p.add_argument("--json", type=Path)
     p.set_defaults(func=cmd_fidelity)
 
