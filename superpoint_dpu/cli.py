@@ -225,6 +225,14 @@ def cmd_eval_compare(args) -> int:
     return 0
 
 
+def cmd_eval_tables(args) -> int:
+    from .evaluation.held_out import tables
+    from .evaluation.paired import parse_bar
+
+    print(tables(args.folder, parse_bar(args.bar)), end="")
+    return 0
+
+
 def cmd_eval_hpatches(args) -> int:
     from .evaluation.hpatches_eval import DEFAULT_SIZE, evaluate_hpatches, format_report
     from .runtime.io import write_json_atomic
@@ -589,6 +597,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
     e.add_argument("--json", type=Path, help="write the differences as JSON")
     e.set_defaults(func=cmd_eval_compare)
+
+    e = ev.add_parser("tables", help="the markdown tables of docs/HELD_OUT.md from a folder of <set>_<name>.json "
+                                     "reports (evaluation/held_out.sh writes one)")
+    e.add_argument("folder", type=Path)
+    e.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03 (a verdict column)")
+    e.set_defaults(func=cmd_eval_tables)
 
     e = ev.add_parser("vo", help="visual odometry (PnP with depth, or essential matrix) with APE/RPE against "
                                  "the ground truth; TUM trajectory, metrics JSON, plots")

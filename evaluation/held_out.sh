@@ -1,0 +1,63 @@
+#!/bin/bash
+# The held-out evaluation of docs/HELD_OUT.md, end to end: the pair sets, every model, every run, then the tables.
+# Usage, from the repository root: bash evaluation/held_out.sh SHARED_DATA OUT
+#   (e.g. ../shared/data out/held_out; about 5 h on 2 cores; SUPERPOINT_DPU=.venv/bin/superpoint-dpu outside the venv)
+# Every step is skipped when its output exists and every eval resumes from its cache, so a stopped run goes on.
+set -euo pipefail
+S=$(realpath "${1:?the shared data folder (images/, homography/, tum/, icl_nuim/, kitti/)}")
+O=$(realpath -m "${2:?an output folder}")
+B=${SUPERPOINT_DPU:-superpoint-dpu}
+mkdir -p "$O/pairs" "$O/cache" "$O/refs" "$O/qat"
+log() { echo "$(date +%T) $*" | tee -a "$O/times.txt"; }
+timed() { local t0=$SECONDS; "$@"; log "$(( SECONDS - t0 )) s: ${*:1:4}"; }
+
+# 1. the pair sets (seeded) and the reference views (the 1st image of every sequence)
+[ -d "$O/pairs/outdoor_v" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$O/pairs/outdoor_v" --per-image 5 --seed 0 --kind viewpoint
+[ -d "$O/pairs/outdoor_i" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$O/pairs/outdoor_i" --per-image 2 --seed 1 --kind illumination
+[ -d "$O/pairs/indoor_v" ] || timed $B pairs make "$S/images/indoor" --out "$O/pairs/indoor_v" --per-image 4 --seed 2 --kind viewpoint
+declare -A SETS=([real]="$S/homography" [outdoor_v]="$O/pairs/outdoor_v" [outdoor_i]="$O/pairs/outdoor_i" [indoor_v]="$O/pairs/indoor_v")
+declare -A REFS=([real]="$S/homography" [outdoor]="$O/pairs/outdoor_v" [indoor]="$O/pairs/indoor_v")
+for r in "${!REFS[@]}"; do
+  mkdir -p "$O/refs/$r"
+  for d in "${REFS[$r]}"/*/; do cp -n "$d"/1.* "$O/refs/$r/$(basename "$d")_$(basename "$d"/1.*)"; done
+done
+
+# 2. the models (never trained or calibrated on images/ or homography/)
+CAL="$S/tum/rgbd_dataset_freiburg2_desk_snippet/rgb $S/icl_nuim/living_room_5/rgb $S/kitti/00_frames_100_119/image_0"
+TRAIN="$S/tum/rgbd_dataset_freiburg2_desk_snippet/rgb $S/tum/fr2_desk_depth_pair/rgb $S/icl_nuim/living_room_5/rgb $S/kitti/00_frames_100_119/image_0 skimage"
+declare -A MODEL
+MODEL[ptq]="$O/ptq_int8.onnx"
+[ -f "${MODEL[ptq]}" ] || timed $B quantize --images data/tum_fr2_desk --height 480 --width 640 --out "${MODEL[ptq]}"
+MODEL[adaround]="$O/adaround_int8.onnx"
+# shellcheck disable=SC2086
+[ -f "${MODEL[adaround]}" ] || timed $B quantize --images $CAL --height 480 --width 640 --algorithm adaround --num-images 16 --out "${MODEL[adaround]}"
+for q in "qat8:--bits 8" "qat4:--bits 4" "qat8_d1:--bits 8 --distill 1"; do
+  name=${q%%:*}
+  # shellcheck disable=SC2086
+  [ -f "$O/qat/$name/export/superpoint_qat_int${name:3:1}_480x640.onnx" ] || timed $B qat --images $TRAIN \
+      --exclude "$S/homography" "$S/images" --out "$O/qat/$name" --labels "$O/qat/labels" ${q#*:}
+  MODEL[$name]="$O/qat/$name/export/superpoint_qat_int${name:3:1}_480x640.onnx"
+done
+
+# 3. every run: FP32, the anchors, each INT8 model with both placements (one network run per image serves both)
+run() { local set=$1 name=$2; shift 2
+  [ -f "$O/${set}_${name}.json" ] || timed $B eval hpatches "${SETS[$set]}" --size 480x640 --means-only \
+      --json "$O/${set}_${name}.json" --cache "$O/cache/${set}_${name}" "$@"; }
+for set in real outdoor_v outdoor_i indoor_v; do
+  run "$set" fp32 --backend torch
+  run "$set" sift --detector sift
+  run "$set" orb --detector orb
+  for name in ptq adaround qat8 qat4 qat8_d1; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps dpu; done
+done
+
+# 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)
+FP32="${MODEL[ptq]%.onnx}_fp32.onnx"
+for r in real outdoor indoor; do
+  for name in ptq adaround qat8 qat4 qat8_d1; do
+    [ -f "$O/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$FP32" --int8 "${MODEL[$name]}" --images "$O/refs/$r" \
+        --sensitivity-images 0 --stages --json "$O/fid_${r}_${name}.json"
+  done
+done
+
+# 5. the tables of docs/HELD_OUT.md
+$B eval tables "$O" --bar prec@3=0.02,H@3=0.03 | tee "$O/tables.md"
