@@ -18,7 +18,7 @@ from .paired import compare
 SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v")
 REFERENCES = ("real", "outdoor", "indoor")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
-LABELS = {"fp32": "FP32", "sift": "SIFT", "orb": "ORB", "ptq": "PTQ default", "ptq_nobc": "PTQ without bias correction",
+LABELS = {"fp32": "FP32", "sift": "SIFT", "orb": "ORB", "ptq": "PTQ default", "ptq_bc": "PTQ + bias correction",
           "adaround": "PTQ + AdaRound", "qat8": "QAT INT8, defaults", "qat8_d1": "QAT INT8, distillation 1",
           "qat4": "QAT INT4, defaults"}
 MEANS = (("keypoints", "kp", ".0f"), ("repeatability", "rep", ".3f"), ("localisation_error", "loc px", ".3f"),

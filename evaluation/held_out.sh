@@ -28,6 +28,9 @@ TRAIN="$S/tum/rgbd_dataset_freiburg2_desk_snippet/rgb $S/tum/fr2_desk_depth_pair
 declare -A MODEL
 MODEL[ptq]="$O/ptq_int8.onnx"
 [ -f "${MODEL[ptq]}" ] || timed $B quantize --images data/tum_fr2_desk --height 480 --width 640 --out "${MODEL[ptq]}"
+MODEL[ptq_bc]="$O/ptq_bc_int8.onnx"
+[ -f "${MODEL[ptq_bc]}" ] || timed $B quantize --images data/tum_fr2_desk --height 480 --width 640 --bias-correction \
+  --out "${MODEL[ptq_bc]}"
 MODEL[adaround]="$O/adaround_int8.onnx"
 # shellcheck disable=SC2086
 [ -f "${MODEL[adaround]}" ] || timed $B quantize --images $CAL --height 480 --width 640 --algorithm adaround --num-images 16 --out "${MODEL[adaround]}"
@@ -47,13 +50,13 @@ for set in real outdoor_v outdoor_i indoor_v; do
   run "$set" fp32 --backend torch
   run "$set" sift --detector sift
   run "$set" orb --detector orb
-  for name in ptq adaround qat8 qat4 qat8_d1; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps dpu; done
+  for name in ptq ptq_bc adaround qat8 qat4 qat8_d1; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps dpu; done
 done
 
 # 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)
 FP32="${MODEL[ptq]%.onnx}_fp32.onnx"
 for r in real outdoor indoor; do
-  for name in ptq adaround qat8 qat4 qat8_d1; do
+  for name in ptq ptq_bc adaround qat8 qat4 qat8_d1; do
     [ -f "$O/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$FP32" --int8 "${MODEL[$name]}" --images "$O/refs/$r" \
         --sensitivity-images 0 --stages --json "$O/fid_${r}_${name}.json"
   done

@@ -1,9 +1,9 @@
-"""Empirical bias correction: each conv's per-channel mean output in INT8 made equal to FP32's.
+"""Empirical bias correction (``quantize --bias-correction``): each conv's per-channel mean output in INT8 made FP32's.
 
 Per-tensor power-of-two weights, int8 biases and clipped activations do not only add noise, they shift
 every channel's mean, and the shifts add up along the network. On the default PTQ model the INT8 semi
-logits of the positions that FP32 detects came out several units below FP32's (docs/HELD_OUT.md, "Where
-the keypoints go"), so whole groups of points fell under the detection threshold. This pass removes that
+logits of the positions that FP32 detects came out several units below FP32's, so whole groups of points
+fell under the detection threshold (docs/HELD_OUT.md, "Where the keypoints go"). This pass removes that
 shift (the empirical form of the bias correction of Nagel et al., "Data-Free Quantization Through Weight
 Equalization and Bias Correction", 2019): for each conv in execution order, the mean over the calibration
 images and positions of its output before the ReLU, per channel, is measured in the INT8 model (with the

@@ -45,7 +45,7 @@ class PtqConfig:
     seed: int = 0
     border_ring: int = 1  # outlier-aware fix points of the H/8 tensors ignore this many border cells; 0: off
     ring_strides: tuple = (8,)
-    bias_correction: bool = True  # per-channel mean outputs made equal to FP32's (quantize/bias_correction.py)
+    bias_correction: bool = False  # per-channel mean outputs made FP32's (quantize/bias_correction.py); off: see there
 
     def __post_init__(self):
         if self.method not in METHODS:

@@ -171,7 +171,7 @@ def cmd_quantize(args) -> int:
     from .quantize.ptq import PtqConfig, format_report, quantize_superpoint
 
     config = PtqConfig(method=args.method, algorithm=args.algorithm, iterations=args.iterations, seed=args.seed,
-                       border_ring=args.border_ring, bias_correction=not args.no_bias_correction)
+                       border_ring=args.border_ring, bias_correction=args.bias_correction)
     report = quantize_superpoint(args.images, args.height, args.width, args.out, weights=args.weights,
                                  fp32_path=args.fp32, config=config, num_images=args.num_images,
                                  equalization=not args.no_equalization, verbose=args.verbose)
@@ -464,8 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-equalization", action="store_true", help="skip the three-way equalisation")
     p.add_argument("--border-ring", type=int, default=1,
                    help="outlier-aware fix points of the H/8 tensors ignore this many border cells (0: off)")
-    p.add_argument("--no-bias-correction", action="store_true",
-                   help="skip the empirical bias correction (each conv's per-channel mean output made FP32's)")
+    p.add_argument("--bias-correction", action="store_true",
+                   help="empirical bias correction: each conv's per-channel mean output made FP32's (more of FP32's "
+                        "points and matches come back, but less precise ones; docs/HELD_OUT.md)")
     p.add_argument("--verbose", action="store_true", help="show amd-quark's own log")
     p.set_defaults(func=cmd_quantize)
 

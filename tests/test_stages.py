@@ -18,10 +18,10 @@ from superpoint_dpu.runtime.preprocess import fit_to_size, to_grey_float
 
 
 @pytest.fixture(scope="module")
-def uncorrected(tmp_path_factory, weights_path):
-    out = tmp_path_factory.mktemp("int8_nobc") / "sp_int8.onnx"
+def corrected(tmp_path_factory, weights_path):
+    out = tmp_path_factory.mktemp("int8_bc") / "sp_int8.onnx"
     return quantize_superpoint([DATA / "tum_fr2_desk"], *INT8_SIZE, out, weights=weights_path, progress=False,
-                               config=PtqConfig(bias_correction=False))
+                               config=PtqConfig(bias_correction=True))
 
 
 def _worst_shifts(fp32_path, model, images):
@@ -31,13 +31,14 @@ def _worst_shifts(fp32_path, model, images):
     return {c["conv"]: float(np.abs(got[c["output"]] - ref[_fp32_name(c["output"])]).max()) for c in convs}
 
 
-def test_bias_correction_removes_the_mean_shift_within_the_dpu_limits(int8_model, uncorrected):
-    assert sum("bias correction:" in r for r in int8_model.rewrites) == 22  # every conv and per-channel affine
-    assert not any("bias correction:" in r for r in uncorrected.rewrites)
+def test_bias_correction_removes_the_mean_shift_within_the_dpu_limits(int8_model, corrected):
+    assert sum("bias correction:" in r for r in corrected.rewrites) == 22  # every conv and per-channel affine
+    assert not any("bias correction:" in r for r in int8_model.rewrites)  # off by default
     calib = load_calibration_set(DATA / "tum_fr2_desk", *INT8_SIZE, progress=False)
-    corrected, plain = onnx.load(int8_model.model), onnx.load(uncorrected.model)
-    before = _worst_shifts(uncorrected.fp32_model, plain, calib.images)
-    after = _worst_shifts(int8_model.fp32_model, corrected, calib.images)
+    plain = onnx.load(int8_model.model)
+    report, corrected = corrected, onnx.load(corrected.model)
+    before = _worst_shifts(int8_model.fp32_model, plain, calib.images)
+    after = _worst_shifts(report.fp32_model, corrected, calib.images)
     # the shifts grow along the network without it (measured at 120x160: semi 0.4, convPa 1.9)
     assert before["/convPb/Conv"] > 0.1 and after["/convPb/Conv"] < 0.5 * before["/convPb/Conv"]
     assert sum(after.values()) < 0.5 * sum(before.values())
@@ -54,10 +55,10 @@ def test_bias_correction_removes_the_mean_shift_within_the_dpu_limits(int8_model
     assert plain_w == {t.name: t.fix_point for t in check_dpu_quantization(corrected) if t.kind != "bias"}
 
 
-def test_bias_correction_is_idempotent_on_its_own_images(int8_model):
+def test_bias_correction_is_idempotent_on_its_own_images(corrected):
     calib = load_calibration_set(DATA / "tum_fr2_desk", *INT8_SIZE, progress=False)
-    model = onnx.load(int8_model.model)
-    lines = correct_biases(onnx.load(int8_model.fp32_model), model, calib.images)
+    model = onnx.load(corrected.model)
+    lines = correct_biases(onnx.load(corrected.fp32_model), model, calib.images)
     shifts = [float(line.split("up to ")[1].split(" ")[0]) for line in lines]
     assert len(lines) == 22 and max(shifts) < 0.2  # what is left: bias rounding and the later convs' own noise
 
