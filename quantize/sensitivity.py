@@ -100,7 +100,9 @@ def _session(model_proto):
     from ..runtime.emulation import with_dpu_rounding
 
     model_proto = with_dpu_rounding(model_proto)  # the DPU's half-up rounding, as in the emulation
-    return ort.InferenceSession(model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    options = ort.SessionOptions()
+    options.log_severity_level = 3  # errors only: a variant's unused scale initializers are not worth a warning each
+    return ort.InferenceSession(model_proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
 def heads_session(model_proto):
