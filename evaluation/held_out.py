@@ -19,8 +19,8 @@ SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v")
 REFERENCES = ("real", "outdoor", "indoor")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
 LABELS = {"fp32": "FP32", "sift": "SIFT", "orb": "ORB", "ptq": "PTQ default", "ptq_bc": "PTQ + bias correction",
-          "adaround": "PTQ + AdaRound", "qat8": "QAT INT8, defaults", "qat8_d1": "QAT INT8, distillation 1",
-          "qat4": "QAT INT4, defaults"}
+          "adaround": "PTQ + AdaRound", "qat8": "QAT INT8, defaults", "qat8_d4": "QAT INT8, distillation 4",
+          "qat4": "QAT INT4, distillation 4"}
 MEANS = (("keypoints", "kp", ".0f"), ("repeatability", "rep", ".3f"), ("localisation_error", "loc px", ".3f"),
          ("homography@1px", "H@1", ".3f"), ("homography@3px", "H@3", ".3f"), ("homography@5px", "H@5", ".3f"),
          ("MMA@3px", "prec@3 (pairs)", ".3f"), ("matching_precision", "pooled prec@3", ".3f"),

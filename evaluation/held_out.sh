@@ -34,7 +34,7 @@ MODEL[ptq_bc]="$O/ptq_bc_int8.onnx"
 MODEL[adaround]="$O/adaround_int8.onnx"
 # shellcheck disable=SC2086
 [ -f "${MODEL[adaround]}" ] || timed $B quantize --images $CAL --height 480 --width 640 --algorithm adaround --num-images 16 --out "${MODEL[adaround]}"
-for q in "qat8:--bits 8" "qat4:--bits 4" "qat8_d1:--bits 8 --distill 1"; do
+for q in "qat8:--bits 8" "qat8_d4:--bits 8 --distill 4" "qat4:--bits 4 --distill 4"; do
   name=${q%%:*}
   # shellcheck disable=SC2086
   [ -f "$O/qat/$name/export/superpoint_qat_int${name:3:1}_480x640.onnx" ] || timed $B qat --images $TRAIN \
@@ -50,13 +50,13 @@ for set in real outdoor_v outdoor_i indoor_v; do
   run "$set" fp32 --backend torch
   run "$set" sift --detector sift
   run "$set" orb --detector orb
-  for name in ptq ptq_bc adaround qat8 qat4 qat8_d1; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps dpu; done
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps dpu; done
 done
 
 # 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)
 FP32="${MODEL[ptq]%.onnx}_fp32.onnx"
 for r in real outdoor indoor; do
-  for name in ptq ptq_bc adaround qat8 qat4 qat8_d1; do
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4; do
     [ -f "$O/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$FP32" --int8 "${MODEL[$name]}" --images "$O/refs/$r" \
         --sensitivity-images 0 --stages --json "$O/fid_${r}_${name}.json"
   done

@@ -475,7 +475,7 @@ class QatConfig:
     lr: float = 1e-4
     fix_point_lr: float = 5e-3
     lr_schedule: str = "constant"
-    distill: float = 4.0
+    distill: float = 1.0  # re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
     descriptor_weight: float = 1.0
     positive_margin: float = 1.0
     negative_margin: float = 0.2

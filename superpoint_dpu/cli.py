@@ -508,8 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
                    help="constant (default), or cosine: anneal both learning rates to 0 over the run")
-    p.add_argument("--distill", type=float, default=4.0,
-                   help="weight of the distillation to FP32 (default 4; 0: off)")
+    p.add_argument("--distill", type=float, default=1.0,
+                   help="weight of the distillation to FP32 (default 1; 0: off)")
     p.add_argument("--export-size", type=_size, default=(480, 640),
                    help="export the trained model at HxW (default 480x640)")
     p.set_defaults(func=cmd_qat)

@@ -145,7 +145,7 @@ def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weight
 
 def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, plain_labels):
     model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
-    config = qat.QatConfig(size=SIZE, fix_point_lr=0.0)  # the training defaults (lr 1e-4, distillation 4)
+    config = qat.QatConfig(size=SIZE, fix_point_lr=0.0)  # the training defaults (lr 1e-4, distillation 1)
     batch = qat.make_batch(images.images, plain_labels, [0, 1], np.random.default_rng(0),
                            AdaptationConfig(**config.warp))
     optimizer = qat._optimizer(model, config)
