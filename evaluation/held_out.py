@@ -106,7 +106,7 @@ def kept_table(folder: Path) -> List[str]:
              "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) |", "|---|---|---|---|---|"]
     order = list(LABELS)
     for r in REFERENCES:
-        paths = folder.glob(f"fid_{r}_*.json")
+        paths = [p for p in folder.glob(f"fid_{r}_*.json") if p.is_file()]
         names = {path: path.stem[len(r) + 5:] for path in paths}
         for path in sorted(names, key=lambda p: (order.index(names[p]) if names[p] in order else len(order), names[p])):
             report = json.loads(path.read_text())
