@@ -27,6 +27,12 @@ MEANS = (("keypoints", "kp", ".0f"), ("repeatability", "rep", ".3f"), ("localisa
          ("matches", "matches", ".1f"))
 
 
+def _order(name: str):
+    """Sort key: the names of LABELS in their order, then the others alphabetically."""
+    names = list(LABELS)
+    return (names.index(name) if name in names else len(names), name)
+
+
 def _load(folder: Path, name: str) -> Dict:
     return json.loads((folder / f"{name}.json").read_text())
 
@@ -39,9 +45,7 @@ def discover(folder: Path):
     names = sorted({p.stem[len(s) + 1:] for s in sets for p in folder.glob(f"{s}_*.json")} - {"fp32"})
     complete = [n for n in names if all((folder / f"{s}_{n}.json").is_file() for s in sets)]
     int8 = [n for n in complete if any(c.startswith("int8 ") for c in _load(folder, f"{sets[0]}_{n}")["means"])]
-    order = list(LABELS)
-    key = lambda n: (order.index(n) if n in order else len(order), n)  # noqa: E731
-    return sets, sorted(int8, key=key), sorted((n for n in complete if n not in int8), key=key)
+    return sets, sorted(int8, key=_order), sorted((n for n in complete if n not in int8), key=_order)
 
 
 def label(name: str) -> str:
@@ -104,11 +108,9 @@ def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[
 def kept_table(folder: Path) -> List[str]:
     lines = ["| references | model | FP32 points with an INT8 point within 1 / 3 px (10th percentile at 1 px) | "
              "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) |", "|---|---|---|---|---|"]
-    order = list(LABELS)
     for r in REFERENCES:
-        paths = [p for p in folder.glob(f"fid_{r}_*.json") if p.is_file()]
-        names = {path: path.stem[len(r) + 5:] for path in paths}
-        for path in sorted(names, key=lambda p: (order.index(names[p]) if names[p] in order else len(order), names[p])):
+        names = {p: p.stem[len(r) + 5:] for p in folder.glob(f"fid_{r}_*.json") if p.is_file()}
+        for path in sorted(names, key=lambda p: _order(names[p])):
             report = json.loads(path.read_text())
             k, c = report["keypoints"], report["descriptor_cosine"]
             rows = report.get("stages", {}).get("rows", [])

@@ -27,7 +27,7 @@ from ..quantize.sensitivity import heads_session, with_quantized
 from ..runtime.emulation import EmulationBackend
 from ..runtime.fixed_point import fix2float, float2fix
 from ..runtime.nms import nms
-from ..runtime.postprocess import CELL, PostprocessConfig, candidates, postprocess
+from ..runtime.postprocess import CELL, PostprocessConfig, postprocess
 from ..runtime.preprocess import quantize_input
 from ..runtime.softmax import cell_probabilities
 

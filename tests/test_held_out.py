@@ -1,7 +1,6 @@
 """`eval tables`: the tables of docs/HELD_OUT.md from a folder of reports, on synthetic reports with known answers."""
 import json
 
-import pytest
 
 from superpoint_dpu.cli import main
 from superpoint_dpu.evaluation.held_out import discover, tables

@@ -42,10 +42,10 @@ def test_bias_correction_removes_the_mean_shift_within_the_dpu_limits(int8_model
     # the shifts grow along the network without it (measured at 120x160: semi 0.4, convPa 1.9)
     assert before["/convPb/Conv"] > 0.1 and after["/convPb/Conv"] < 0.5 * before["/convPb/Conv"]
     assert sum(after.values()) < 0.5 * sum(before.values())
+    tensors = check_dpu_quantization(corrected)
+    fps = {t.name: t.fix_point for t in tensors}
     for c in correctable_convs(corrected):  # every bias within the DPU's shifts, on its int8 grid
-        fps = {t.name: t.fix_point for t in check_dpu_quantization(corrected)}
-        fp_b = next(t.fix_point for t in check_dpu_quantization(corrected) if t.consumer == c["conv"]
-                    and t.kind == "bias")
+        fp_b = next(t.fix_point for t in tensors if t.consumer == c["conv"] and t.kind == "bias")
         cut = c["fp_w"] + c["fp_in"] - c["fp_out"]
         assert SHIFT_CUT_RANGE[0] <= cut <= SHIFT_CUT_RANGE[1]
         low, high = shift_bias_range(cut)
