@@ -15,6 +15,9 @@ demo: $(STAMP)
 test: host-test board-test
 
 host-test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/python tools/import_graph.py
 	$(BIN)/python -m pytest -q
 
 # The board's environment (numpy 1.26, no torch/onnx/onnxruntime/amd-quark), the wheel installed without the host

@@ -2,7 +2,8 @@
 
 Names are resolved lazily (PEP 562) so importing one submodule does not import the rest.
 """
-from ..runtime.lazy import lazy_getattr
+
+from ..core.lazy import lazy_getattr
 
 _API = {
     "read_xmodel": "xmodel",

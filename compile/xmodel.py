@@ -7,20 +7,19 @@ neither Xilinx's ``xir`` nor ``vart`` (which are not on PyPI).
 
 Board-side module: imports only the standard library, numpy and protobuf.
 """
-import os
+
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Tuple, Union
+from typing import Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message, message_factory
 
-from ..runtime.errors import XModelError
+from ..core.errors import XModelError
+from ..core.pathlike import PathLike
 
-PathLike = Union[str, os.PathLike]
-
-MAX_FILE_BYTES = 2 * 1024 ** 3  # protobuf cannot hold a message of 2 GiB or more
+MAX_FILE_BYTES = 2 * 1024**3  # protobuf cannot hold a message of 2 GiB or more
 MAX_SUBGRAPH_DEPTH = 32  # real files nest 3 levels (root, device subgraphs, DPU super-layers)
 
 # Tensor.data_type. Vitis AI 3.x inserted BFLOAT before UNKNOWN, so 5 means BFLOAT there and UNKNOWN in 2.x.
@@ -263,7 +262,7 @@ class XModel:
         if isinstance(libs, dict):
             for key in libs:
                 if isinstance(key, str) and key.startswith("xcompiler."):
-                    return key.split(" ", 1)[0][len("xcompiler."):] or None
+                    return key.split(" ", 1)[0][len("xcompiler.") :] or None
         return None
 
     def consumers(self) -> Dict[str, List[str]]:
@@ -293,8 +292,18 @@ class XModel:
 # ---------------------------------------------------------------------------------------------------------------
 # Decoding
 
-_DTYPES = {"FLOAT32": np.float32, "FLOAT64": np.float64, "XINT8": np.int8, "INT8": np.int8, "XUINT8": np.uint8,
-           "UINT8": np.uint8, "INT16": np.int16, "INT32": np.int32, "INT64": np.int64, "UINT32": np.uint32}
+_DTYPES = {
+    "FLOAT32": np.float32,
+    "FLOAT64": np.float64,
+    "XINT8": np.int8,
+    "INT8": np.int8,
+    "XUINT8": np.uint8,
+    "UINT8": np.uint8,
+    "INT16": np.int16,
+    "INT32": np.int32,
+    "INT64": np.int64,
+    "UINT32": np.uint32,
+}
 
 
 def _array(path: Path, op: XOp) -> np.ndarray:
@@ -358,9 +367,15 @@ def _op(proto, legacy: bool) -> XOp:
     fix_point = _int_attr(tensor_attrs, "fix_point")
     if fix_point is None and proto.op_type == "fix":
         fix_point = _int_attr(attrs, "fix_point")
-    tensor = XTensor(name=t.tensor_name, shape=tuple(t.tensor_dim), data_type=_data_type(
-        t.data_type, t.tensor_bit_width, legacy), bit_width=t.tensor_bit_width, fix_point=fix_point,
-        producer=proto.op_name, attrs=tensor_attrs)
+    tensor = XTensor(
+        name=t.tensor_name,
+        shape=tuple(t.tensor_dim),
+        data_type=_data_type(t.data_type, t.tensor_bit_width, legacy),
+        bit_width=t.tensor_bit_width,
+        fix_point=fix_point,
+        producer=proto.op_name,
+        attrs=tensor_attrs,
+    )
     inputs: Dict[str, Tuple[str, ...]] = {}
     for arg in proto.args:
         inputs[arg.arg_name] = inputs.get(arg.arg_name, ()) + tuple(arg.arg_ops)
@@ -369,13 +384,19 @@ def _op(proto, legacy: bool) -> XOp:
 
 def _subgraph(path: Path, proto, depth: int) -> XSubgraph:
     if depth > MAX_SUBGRAPH_DEPTH:
-        raise XModelError(f"{path}: subgraph tree is nested deeper than {MAX_SUBGRAPH_DEPTH} levels; "
-                          "this is not an xmodel vai_c_xir or vai_q writes")
+        raise XModelError(
+            f"{path}: subgraph tree is nested deeper than {MAX_SUBGRAPH_DEPTH} levels; "
+            "this is not an xmodel vai_c_xir or vai_q writes"
+        )
     attrs = _attrs(proto.subg_attr)
     device = attrs.get("device")
-    return XSubgraph(name=proto.subgraph_name, device=device if isinstance(device, str) else "", attrs=attrs,
-                     op_names=tuple(proto.op_name),
-                     children=[_subgraph(path, child, depth + 1) for child in proto.subg_child])
+    return XSubgraph(
+        name=proto.subgraph_name,
+        device=device if isinstance(device, str) else "",
+        attrs=attrs,
+        op_names=tuple(proto.op_name),
+        children=[_subgraph(path, child, depth + 1) for child in proto.subg_child],
+    )
 
 
 def _parse(path: Path, data: bytes):
@@ -383,9 +404,11 @@ def _parse(path: Path, data: bytes):
     try:
         graph.ParseFromString(data)
     except Exception:  # DecodeError; some protobuf builds raise RuntimeError or ValueError instead
-        raise XModelError(f"{path} is not a readable xmodel: its {len(data)} bytes do not parse as the protobuf "
-                          "message serial_v2.Graph (the file is truncated, corrupted, or of another kind); "
-                          "copy it again from vai_c_xir's output folder") from None
+        raise XModelError(
+            f"{path} is not a readable xmodel: its {len(data)} bytes do not parse as the protobuf "
+            "message serial_v2.Graph (the file is truncated, corrupted, or of another kind); "
+            "copy it again from vai_c_xir's output folder"
+        ) from None
     return graph
 
 
@@ -395,8 +418,9 @@ def _link(path: Path, model: XModel) -> None:
     for op in model.ops.values():
         for src in op.input_ops:
             if src not in model.ops:
-                raise XModelError(f"{path}: op {op.name!r} takes input from {src!r}, which is not in the graph; "
-                                  "the file is corrupted")
+                raise XModelError(
+                    f"{path}: op {op.name!r} takes input from {src!r}, which is not in the graph; the file is corrupted"
+                )
     users = model.consumers()
     graph_outputs = {t.producer for t in model.graph_outputs}
 
@@ -404,16 +428,21 @@ def _link(path: Path, model: XModel) -> None:
         ops = set()
         for name in node.op_names:
             if name not in model.ops:
-                raise XModelError(f"{path}: subgraph {node.name!r} lists op {name!r}, which is not in the graph; "
-                                  "the file is corrupted")
+                raise XModelError(
+                    f"{path}: subgraph {node.name!r} lists op {name!r}, which is not in the graph; "
+                    "the file is corrupted"
+                )
             ops.add(name)
         for child in node.children:
             ops |= fill(child)
         node.all_ops = tuple(sorted(ops, key=order.__getitem__))
         inputs = {src for name in node.all_ops for src in model.ops[name].input_ops if src not in ops}
         node.inputs = [model.ops[name].output for name in sorted(inputs, key=order.__getitem__)]
-        node.outputs = [model.ops[name].output for name in node.all_ops
-                        if name in graph_outputs or any(user not in ops for user in users[name])]
+        node.outputs = [
+            model.ops[name].output
+            for name in node.all_ops
+            if name in graph_outputs or any(user not in ops for user in users[name])
+        ]
         return ops
 
     fill(model.root)
@@ -429,8 +458,10 @@ def read_xmodel(path: PathLike) -> XModel:
     if not path.is_file():
         raise XModelError(f"{path} is not a file; give the path of a .xmodel file")
     if size >= MAX_FILE_BYTES:
-        raise XModelError(f"{path} is {size} bytes; an xmodel is a single protobuf message, which is always "
-                          "under 2 GiB, so this is not an xmodel")
+        raise XModelError(
+            f"{path} is {size} bytes; an xmodel is a single protobuf message, which is always "
+            "under 2 GiB, so this is not an xmodel"
+        )
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -456,13 +487,21 @@ def parse_xmodel(data: bytes, path: PathLike = "<bytes>") -> XModel:
     ops: Dict[str, XOp] = {}
     for proto in graph.op_node:
         if not proto.op_name or not proto.op_type or not proto.HasField("output_tensor"):
-            raise XModelError(f"{path} is not a valid xmodel: op {proto.op_name!r} of type {proto.op_type!r} "
-                              "lacks a name, a type or an output tensor")
+            raise XModelError(
+                f"{path} is not a valid xmodel: op {proto.op_name!r} of type {proto.op_type!r} "
+                "lacks a name, a type or an output tensor"
+            )
         if proto.op_name in ops:
             raise XModelError(f"{path} is not a valid xmodel: op {proto.op_name!r} appears twice")
         ops[proto.op_name] = _op(proto, legacy)
-    model = XModel(path=path, size=len(data), graph_name=graph.graph_name, attrs=attrs, ops=ops,
-                   root=_subgraph(path, graph.subg_root, 0),
-                   op_defs={d.name: d.annotation for d in graph.op_defs})
+    model = XModel(
+        path=path,
+        size=len(data),
+        graph_name=graph.graph_name,
+        attrs=attrs,
+        ops=ops,
+        root=_subgraph(path, graph.subg_root, 0),
+        op_defs={d.name: d.annotation for d in graph.op_defs},
+    )
     _link(path, model)
     return model

@@ -5,13 +5,14 @@ unchanged: mutual-nearest-neighbour matching on L2-normalised descriptors. ORB's
 vectors scaled to unit length, on which the L2 order is the Hamming order, so the matches are those of Hamming
 matching. Keypoints are OpenCV's (x, y), pixel centres at integers, as ours; scores are OpenCV's responses.
 """
+
 import time
 from typing import Dict, Optional, Sequence
 
 import cv2
 import numpy as np
 
-from ..runtime.errors import ConfigError
+from ..core.errors import ConfigError
 from ..runtime.pipeline import Features
 
 ANCHORS = ("sift", "orb")
@@ -46,13 +47,19 @@ class OpenCvDetector:
         if desc is None:
             desc = np.zeros((0, 128 if self.name == "sift" else 32), np.float32 if self.name == "sift" else np.uint8)
         if self.name == "orb":
-            desc = (np.unpackbits(desc, axis=1).astype(np.float32) * 2.0 - 1.0)
+            desc = np.unpackbits(desc, axis=1).astype(np.float32) * 2.0 - 1.0
         desc = desc.astype(np.float32)
         norms = np.linalg.norm(desc, axis=1, keepdims=True)
         desc = desc / np.maximum(norms, 1e-12)
         elapsed = time.perf_counter() - t0
-        timings = {"preprocess": 0.0, "backend": elapsed, "softmax": 0.0, "nms": 0.0, "descriptors": 0.0,
-                   "total": elapsed}
+        timings = {
+            "preprocess": 0.0,
+            "backend": elapsed,
+            "softmax": 0.0,
+            "nms": 0.0,
+            "descriptors": 0.0,
+            "total": elapsed,
+        }
         return Features(keypoints, scores, desc, tuple(grey.shape[:2]), timings, self.name, "-", 1.0)
 
     def detect_placements(self, image: np.ndarray, placements: Sequence[str]) -> Dict[str, Features]:

@@ -1,9 +1,10 @@
 """Figures of the benchmarks (Agg backend, PNG written atomically); matplotlib is imported inside."""
+
 from pathlib import Path
 
 import numpy as np
 
-from ..runtime.io import PathLike
+from ..core.pathlike import PathLike
 from .plots import pyplot, save_figure
 from .softmax_bench import SoftmaxBench
 

@@ -4,6 +4,7 @@ Real network outputs (default weights, a real image) are post-processed over and
 the reference (runtime/reference.py), by ``ps`` and by ``ps-sparse``, in alternating rounds so
 that machine noise hits all three alike; medians after warm-up, single-threaded OpenCV.
 """
+
 import statistics
 import time
 from dataclasses import asdict, dataclass
@@ -13,9 +14,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..runtime.postprocess import PostprocessConfig, postprocess
+from ..core.contract import PostprocessConfig
+from ..core.tensors import dequantize
+from ..runtime.postprocess import postprocess
 from ..runtime.reference import reference_postprocess
-from ..runtime.tensors import dequantize
 
 
 @dataclass
@@ -39,7 +41,7 @@ class BenchResult:
 def network_outputs(image_path, height: int, width: int, weights=None, int8_model=None):
     """(NHWC raw heads, fix points) on ``image_path`` fitted to HxW: torch FP32, or with
     ``int8_model`` the int8 tensors of the DPU emulation (at that model's size)."""
-    from ..runtime.io import read_image
+    from ..core.io import read_image
     from ..runtime.preprocess import fit_to_size, float_input, preprocess, quantize_input
 
     if int8_model is not None:
@@ -55,8 +57,15 @@ def network_outputs(image_path, height: int, width: int, weights=None, int8_mode
     return TorchBackend(weights).run(float_input(preprocess(image).image)), {}
 
 
-def run_bench(outputs, image_name: str, repeats: int = 10, rounds: int = 5, warmup: int = 2,
-              max_keypoints: int = 1000, fix_points=None) -> BenchResult:
+def run_bench(
+    outputs,
+    image_name: str,
+    repeats: int = 10,
+    rounds: int = 5,
+    warmup: int = 2,
+    max_keypoints: int = 1000,
+    fix_points=None,
+) -> BenchResult:
     """Time reference, ps and ps-sparse on the same outputs; check that they agree.
 
     Each round runs every implementation ``warmup + repeats`` times in a row (the first
@@ -85,23 +94,34 @@ def run_bench(outputs, image_name: str, repeats: int = 10, rounds: int = 5, warm
                     if i < warmup:
                         continue
                     times[name].append(elapsed)
-                    for stage, value in (result.timings.items() if name in stages else ()):
+                    for stage, value in result.timings.items() if name in stages else ():
                         stages[name].setdefault(stage, []).append(value)
     finally:
         cv2.setNumThreads(threads)
     ref = runs["reference"]()
     dets = {m: runs[m]() for m in configs}
     identical = {
-        m: bool(np.array_equal(d.keypoints, ref[0]) and np.allclose(d.scores, ref[1], rtol=1e-5, atol=1e-7)
-                and np.allclose(d.descriptors, ref[2], atol=1e-5))
+        m: bool(
+            np.array_equal(d.keypoints, ref[0])
+            and np.allclose(d.scores, ref[1], rtol=1e-5, atol=1e-7)
+            and np.allclose(d.descriptors, ref[2], atol=1e-5)
+        )
         for m, d in dets.items()
     }
-    identical["ps-sparse == ps"] = bool(np.array_equal(dets["ps"].keypoints, dets["ps-sparse"].keypoints)
-                                        and np.array_equal(dets["ps"].scores, dets["ps-sparse"].scores))
+    identical["ps-sparse == ps"] = bool(
+        np.array_equal(dets["ps"].keypoints, dets["ps-sparse"].keypoints)
+        and np.array_equal(dets["ps"].scores, dets["ps-sparse"].scores)
+    )
     median = {k: 1e3 * statistics.median(v) for k, v in times.items()}
     return BenchResult(
-        image=image_name, tensors=str(outputs["semi"].dtype), height=int(semi.shape[1] * 8), width=int(semi.shape[2] * 8), repeats=repeats * rounds,
-        keypoints=len(ref[0]), cells_evaluated=dets["ps-sparse"].cells_evaluated, median_ms=median,
+        image=image_name,
+        tensors=str(outputs["semi"].dtype),
+        height=int(semi.shape[1] * 8),
+        width=int(semi.shape[2] * 8),
+        repeats=repeats * rounds,
+        keypoints=len(ref[0]),
+        cells_evaluated=dets["ps-sparse"].cells_evaluated,
+        median_ms=median,
         stage_ms={m: {s: 1e3 * statistics.median(v) for s, v in st.items()} for m, st in stages.items()},
         speedup={m: median["reference"] / median[m] for m in configs},
         identical=identical,
@@ -117,10 +137,16 @@ def format_table(result: BenchResult) -> str:
     ]
     for m in ("ps", "ps-sparse"):
         st = result.stage_ms[m]
-        lines.append(f"{m:<14} {result.median_ms[m]:>10.2f} {result.speedup[m]:>8.1f}x  "
-                     f"{st['softmax']:.2f} / {st['nms']:.2f} / {st['descriptors']:.2f}")
-    lines.append(f"softmax stage: ps-sparse {result.stage_ms['ps']['softmax'] / result.stage_ms['ps-sparse']['softmax']:.2f}x "
-                 f"faster than ps")
-    lines.append(f"ps-sparse evaluated {100 * result.cells_evaluated:.1f} % of the cells; identical results: "
-                 + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in result.identical.items()))
+        lines.append(
+            f"{m:<14} {result.median_ms[m]:>10.2f} {result.speedup[m]:>8.1f}x  "
+            f"{st['softmax']:.2f} / {st['nms']:.2f} / {st['descriptors']:.2f}"
+        )
+    lines.append(
+        f"softmax stage: ps-sparse {result.stage_ms['ps']['softmax'] / result.stage_ms['ps-sparse']['softmax']:.2f}x "
+        f"faster than ps"
+    )
+    lines.append(
+        f"ps-sparse evaluated {100 * result.cells_evaluated:.1f} % of the cells; identical results: "
+        + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in result.identical.items())
+    )
     return "\n".join(lines)

@@ -17,6 +17,7 @@ plus ``fix_points`` (input, semi, desc); tests/fakes/vart.py replays this format
 
 Board-side module: numpy and OpenCV at import; the backends import what they need.
 """
+
 import os
 import platform
 import sys
@@ -27,8 +28,8 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..runtime.errors import ConfigError, SuperPointDpuError
-from ..runtime.io import PathLike, read_image, write_bytes_atomic
+from ..core.errors import ConfigError, SuperPointDpuError
+from ..core.io import PathLike, read_image, write_bytes_atomic
 from ..runtime.preprocess import fit_to_size
 
 ROLES = ("semi", "desc")
@@ -96,8 +97,12 @@ def _sha256(path: Path) -> str:
 def _environment() -> Dict[str, str]:
     import cv2
 
-    env = {"python": platform.python_version(), "platform": platform.platform(), "numpy": np.__version__,
-           "opencv": cv2.__version__}
+    env = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    }
     module = sys.modules.get("pynq_dpu")
     if module is not None:
         env["pynq_dpu"] = str(getattr(module, "__version__", "unknown"))
@@ -111,8 +116,10 @@ def load_frames(folders: Sequence[PathLike], size, max_frames: int) -> List[tupl
 
     paths = [p for folder in folders for p in list_frames(folder)][:max_frames]
     if len(paths) < 2:
-        raise ConfigError(f"board-check needs at least 2 consecutive frames, found {len(paths)} in "
-                          f"{', '.join(str(f) for f in folders)}; give a folder of frames with --frames")
+        raise ConfigError(
+            f"board-check needs at least 2 consecutive frames, found {len(paths)} in "
+            f"{', '.join(str(f) for f in folders)}; give a folder of frames with --frames"
+        )
     return [(str(p), fit_to_size(read_image(p), *size)[0]) for p in paths]
 
 
@@ -149,8 +156,9 @@ def read_recording(path: PathLike):
             runs = {k: data[k] for k in ("input",) + ROLES}
             fix = [int(v) for v in data["fix_points"]]
     except (OSError, ValueError, KeyError) as exc:
-        raise ConfigError(f"{path} is not a board-check recording (.npz with input, semi, desc, fix_points): "
-                          f"{exc}") from None
+        raise ConfigError(
+            f"{path} is not a board-check recording (.npz with input, semi, desc, fix_points): {exc}"
+        ) from None
     return runs, dict(zip(("input",) + ROLES, fix))
 
 
@@ -162,9 +170,18 @@ def compare(runs: Dict[str, np.ndarray], fix_points: Dict[str, int], emulation) 
         got, want = runs[role].astype(np.int16), expected[role].astype(np.int16)
         delta = np.abs(got - want)
         where = np.argwhere(delta > 0)
-        diffs.append(TensorDiff(role, fix_points[role], emulation.outputs[role].fix_point, int(delta.size),
-                                int((delta > 0).sum()), int(delta.max(initial=0)), int((delta == 1).sum()),
-                                where[0].tolist() if len(where) else None))
+        diffs.append(
+            TensorDiff(
+                role,
+                fix_points[role],
+                emulation.outputs[role].fix_point,
+                int(delta.size),
+                int((delta > 0).sum()),
+                int(delta.max(initial=0)),
+                int((delta == 1).sum()),
+                where[0].tolist() if len(where) else None,
+            )
+        )
     return diffs
 
 
@@ -173,11 +190,15 @@ def _emulation_for(int8_model: PathLike, size, input_fix_point: int):
 
     emu = EmulationBackend(int8_model)
     if tuple(emu.fixed_size) != tuple(size):
-        raise ConfigError(f"{Path(int8_model).name} takes {emu.fixed_size[0]}x{emu.fixed_size[1]} but the xmodel "
-                          f"{size[0]}x{size[1]}: give the INT8 model of the xmodel's size")
+        raise ConfigError(
+            f"{Path(int8_model).name} takes {emu.fixed_size[0]}x{emu.fixed_size[1]} but the xmodel "
+            f"{size[0]}x{size[1]}: give the INT8 model of the xmodel's size"
+        )
     if emu.input.fix_point != input_fix_point:
-        raise ConfigError(f"{Path(int8_model).name} quantises its input with fix point {emu.input.fix_point}, the "
-                          f"xmodel with {input_fix_point}: give the INT8 model the xmodel was made from")
+        raise ConfigError(
+            f"{Path(int8_model).name} quantises its input with fix point {emu.input.fix_point}, the "
+            f"xmodel with {input_fix_point}: give the INT8 model the xmodel was made from"
+        )
     return emu
 
 
@@ -220,17 +241,26 @@ def _threaded(backend, inputs: List[np.ndarray], threads: int):
     return results, len(inputs) / elapsed
 
 
-def run_board_check(xmodel: PathLike, board: Optional[str] = None, bitstream: Optional[PathLike] = None,
-                    frames: Optional[Sequence[PathLike]] = None, max_frames: int = 8, threads: int = 2,
-                    int8_model: Optional[PathLike] = None, record: Optional[PathLike] = None, rounds: int = 3,
-                    min_pass_s: float = 2.0, progress: bool = True) -> BoardCheck:
+def run_board_check(
+    xmodel: PathLike,
+    board: Optional[str] = None,
+    bitstream: Optional[PathLike] = None,
+    frames: Optional[Sequence[PathLike]] = None,
+    max_frames: int = 8,
+    threads: int = 2,
+    int8_model: Optional[PathLike] = None,
+    record: Optional[PathLike] = None,
+    rounds: int = 3,
+    min_pass_s: float = 2.0,
+    progress: bool = True,
+) -> BoardCheck:
     """The whole acceptance run on this board (see the module docstring)."""
     import time
 
+    from ..core.artifacts import sample_path
+    from ..core.contract import PLACEMENTS
     from ..runtime.dpu import DpuBackend, check_deployable
     from ..runtime.pipeline import SuperPoint
-    from ..runtime.postprocess import PLACEMENTS
-    from .data import sample_path
     from .softmax_bench import bench_size
 
     if threads < 2:
@@ -258,9 +288,23 @@ def run_board_check(xmodel: PathLike, board: Optional[str] = None, bitstream: Op
     outputs, threaded_fps = _threaded(several, inputs, threads)
     differing = sum(not all(np.array_equal(out[r], runs[r][k][None]) for r in ROLES) for k, out in enumerate(outputs))
     notes = list(single.notes) + [n for n in several.notes[1:] if n not in single.notes]
-    result = BoardCheck(verdict.board, str(xmodel), _sha256(xmodel), f"0x{verdict.expected_fingerprint:x}",
-                        list(size), fix_points, notes, [name for name, _ in images], one_ms, threads, threaded_fps,
-                        differing == 0, differing, str(record), environment=_environment())
+    result = BoardCheck(
+        verdict.board,
+        str(xmodel),
+        _sha256(xmodel),
+        f"0x{verdict.expected_fingerprint:x}",
+        list(size),
+        fix_points,
+        notes,
+        [name for name, _ in images],
+        one_ms,
+        threads,
+        threaded_fps,
+        differing == 0,
+        differing,
+        str(record),
+        environment=_environment(),
+    )
     if int8_model is not None:
         try:
             emu = _emulation_for(int8_model, size, fix_points["input"])
@@ -269,16 +313,17 @@ def run_board_check(xmodel: PathLike, board: Optional[str] = None, bitstream: Op
         else:
             result.comparison = compare(runs, fix_points, emu)
     else:
-        result.comparison_note = (f"not compared: give --int8 MODEL_int8.onnx where onnxruntime is installed, or "
-                                  f"copy {record.name} to a PC and run `superpoint-dpu board-check --compare "
-                                  f"{record.name} --int8 MODEL_int8.onnx`")
-    with_softmax = DpuBackend(xmodel, overlay=overlay, board=verdict.board, softmax_in_model=True)
-    backends = {p: with_softmax if p == "dpu" else single for p in PLACEMENTS}
+        result.comparison_note = (
+            f"not compared: give --int8 MODEL_int8.onnx where onnxruntime is installed, or "
+            f"copy {record.name} to a PC and run `superpoint-dpu board-check --compare "
+            f"{record.name} --int8 MODEL_int8.onnx`"
+        )
+    placements = PLACEMENTS if single.softmax is not None else tuple(p for p in PLACEMENTS if p != "ps-int8")
     fitted = [image for _, image in images]
-    _, table = bench_size(lambda p: SuperPoint(backends[p], softmax=p), fitted, PLACEMENTS, rounds=rounds,
-                          warmup=1, min_pass_s=min_pass_s)
+    _, table = bench_size(
+        lambda p: SuperPoint(single, softmax=p), fitted, placements, rounds=rounds, warmup=1, min_pass_s=min_pass_s
+    )
     result.placements = {p: asdict(r) for p, r in table.items()}
-    result.notes.append("placement dpu: " + with_softmax.notes[-1].split(": ", 1)[-1])
     return result
 
 
@@ -291,8 +336,10 @@ def format_diffs(diffs: List[TensorDiff]) -> List[str]:
         if d.differing == 0:
             lines.append(f"{head} identical ({d.bytes} bytes)")
         else:
-            lines.append(f"{head} {d.differing} of {d.bytes} bytes differ ({d.one_lsb} by 1 LSB, at most "
-                         f"{d.max_abs_lsb} LSB); first at [frame, y, x, channel] = {d.first_index}")
+            lines.append(
+                f"{head} {d.differing} of {d.bytes} bytes differ ({d.one_lsb} by 1 LSB, at most "
+                f"{d.max_abs_lsb} LSB); first at [frame, y, x, channel] = {d.first_index}"
+            )
     return lines
 
 
@@ -301,28 +348,41 @@ def format_board_check(result: BoardCheck) -> str:
     from .softmax_bench import PAPER_TABLE_II
 
     h, w = result.size
-    lines = [f"board-check on the {result.board}: {Path(result.xmodel).name} ({h}x{w}, fingerprint "
-             f"{result.fingerprint}, sha256 {result.xmodel_sha256[:16]}...)",
-             f"fix points: input {result.fix_points['input']}, semi {result.fix_points['semi']}, desc "
-             f"{result.fix_points['desc']}"]
+    lines = [
+        f"board-check on the {result.board}: {Path(result.xmodel).name} ({h}x{w}, fingerprint "
+        f"{result.fingerprint}, sha256 {result.xmodel_sha256[:16]}...)",
+        f"fix points: input {result.fix_points['input']}, semi {result.fix_points['semi']}, desc "
+        f"{result.fix_points['desc']}",
+    ]
     lines += [f"  {note}" for note in result.notes]
-    lines.append(f"frames: {len(result.frames)}; one runner {result.one_runner_ms:.2f} ms per frame; "
-                 f"{result.threads} runners on {result.threads} threads {result.threaded_fps:.1f} frames/s, outputs "
-                 + ("identical to one runner's" if result.threaded_identical else
-                    f"DIFFERENT from one runner's in {result.threaded_differing_frames} frames"))
+    lines.append(
+        f"frames: {len(result.frames)}; one runner {result.one_runner_ms:.2f} ms per frame; "
+        f"{result.threads} runners on {result.threads} threads {result.threaded_fps:.1f} frames/s, outputs "
+        + (
+            "identical to one runner's"
+            if result.threaded_identical
+            else f"DIFFERENT from one runner's in {result.threaded_differing_frames} frames"
+        )
+    )
     lines.append(f"raw int8 outputs recorded in {result.recording}")
     lines.append("DPU against the INT8 emulation, byte for byte:")
     lines += format_diffs(result.comparison) if result.comparison else [f"  {result.comparison_note}"]
     paper = PAPER_TABLE_II.get((h, w))
     lines.append("")
-    lines.append(f"{'placement':<10} {'inference ms':>12} {'softmax ms':>10} {'rest ms':>8} {'serial FPS':>10} "
-                 f"{'stream FPS':>10} {'matches':>8}")
+    lines.append(
+        f"{'placement':<10} {'inference ms':>12} {'softmax ms':>10} {'rest ms':>8} {'serial FPS':>10} "
+        f"{'stream FPS':>10} {'matches':>8}"
+    )
     for placement, r in result.placements.items():
-        lines.append(f"{placement:<10} {r['backend_ms']:>12.2f} {r['softmax_ms']:>10.2f} {r['rest_ms']:>8.2f} "
-                     f"{r['serial_fps']:>10.1f} {r['stream_fps']:>10.1f} {r['matches']:>8.1f}")
+        lines.append(
+            f"{placement:<10} {r['backend_ms']:>12.2f} {r['softmax_ms']:>10.2f} {r['rest_ms']:>8.2f} "
+            f"{r['serial_fps']:>10.1f} {r['stream_fps']:>10.1f} {r['matches']:>8.1f}"
+        )
     if paper:
-        lines.append(f"paper, KV260 {w}x{h}: PS softmax {paper[0]} FPS ({paper[1]} matches), \"DPU softmax\" "
-                     f"{paper[2]} FPS ({paper[3]} matches)")
+        lines.append(
+            f'paper, KV260 {w}x{h}: PS softmax {paper[0]} FPS ({paper[1]} matches), "DPU softmax" '
+            f"{paper[2]} FPS ({paper[3]} matches)"
+        )
     return "\n".join(lines)
 
 

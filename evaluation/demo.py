@@ -4,50 +4,43 @@ the softmax on the PS and "on the DPU") side by side.
 
 The INT8 model is quantised once, on the bundled TUM frames (never on the evaluated pair), at the
 pair's size, and cached next to the weights."""
+
 from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
 
-from ..runtime.io import read_image, write_image_atomic, write_json_atomic
+from ..core.artifacts import sample_path
+from ..core.io import read_image, write_image_atomic, write_json_atomic
+from ..quantize.ptq import cached_int8_model
+from ..runtime.matching import match_descriptors
 from ..runtime.pipeline import SuperPoint
-from .data import sample_path
 from .drawing import draw_matches
 from .homography import match_errors, read_homography
 from .hpatches import list_pairs
-from .matching import match_descriptors
 
-RUNS = (("torch", "ps"), ("onnx", "ps"), ("onnx", "ps-sparse"), ("int8", "ps"), ("int8", "ps-sparse"),
-        ("int8", "dpu"))
-
-
-def cached_int8_model(weights, height: int, width: int, progress: bool = True) -> Path:
-    """The INT8 model of ``weights`` at HxW, quantised on the bundled TUM frames with the default recipe
-    (cached; the key holds the weights and the recipe, so a changed default quantises again)."""
-    import hashlib
-    from dataclasses import asdict
-
-    from ..models.weights import cache_dir, resolve_weights, sha256_of
-    from ..quantize.ptq import PtqConfig, quantize_superpoint
-
-    path, _ = resolve_weights(weights)
-    recipe = repr(sorted(asdict(PtqConfig()).items()))
-    digest = hashlib.sha256((sha256_of(path) + recipe).encode()).hexdigest()[:16]
-    target = cache_dir() / "int8" / f"superpoint-{digest}-{height}x{width}_int8.onnx"
-    if not target.is_file() or not target.with_name(target.stem + "_fp32.onnx").is_file():
-        if progress:
-            print(f"quantising the INT8 model once ({height}x{width}, calibration on {sample_path('tum_fr2_desk')})")
-        quantize_superpoint([sample_path("tum_fr2_desk")], height, width, target, weights=path, progress=progress)
-    return target
+RUNS = (
+    ("torch", "ps"),
+    ("onnx", "ps"),
+    ("onnx", "ps-sparse"),
+    ("int8", "ps"),
+    ("int8", "ps-sparse"),
+    ("int8", "ps-int8"),
+)
 
 
 def match_pair(sp: SuperPoint, image1, image2, h: Optional[np.ndarray]) -> Dict:
     """Detect in both images, MNN-match, and score against the homography when given."""
     f1, f2 = sp.detect(image1), sp.detect(image2)
     matches = match_descriptors(f1.descriptors, f2.descriptors)
-    row = {"keypoints": [len(f1), len(f2)], "matches": len(matches), "features": (f1, f2), "pairs": matches.pairs,
-           "timings_ms": {k: 1e3 * (f1.timings[k] + f2.timings[k]) / 2 for k in f1.timings},
-           "cells_evaluated": (f1.cells_evaluated + f2.cells_evaluated) / 2}
+    row = {
+        "keypoints": [len(f1), len(f2)],
+        "matches": len(matches),
+        "features": (f1, f2),
+        "pairs": matches.pairs,
+        "timings_ms": {k: 1e3 * (f1.timings[k] + f2.timings[k]) / 2 for k in f1.timings},
+        "cells_evaluated": (f1.cells_evaluated + f2.cells_evaluated) / 2,
+    }
     if h is not None:
         errors = match_errors(f1.keypoints, f2.keypoints, matches.pairs, h)
         row["errors"] = errors
@@ -68,7 +61,7 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
         if backend == "int8" and backend not in backends:
             from ..runtime.emulation import EmulationBackend
 
-            backends[backend] = EmulationBackend(cached_int8_model(weights, *size), softmax_in_model=True)
+            backends[backend] = EmulationBackend(cached_int8_model(weights, *size))
         elif backend not in backends:
             backends[backend] = SuperPoint(backend, weights=weights).backend
         sp = SuperPoint(backends[backend], softmax=softmax)
@@ -80,13 +73,15 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
     first = rows[0]
     f1, f2 = first["features"]
     correct = first["errors"] <= 3.0
-    picture = write_image_atomic(out / "matches.png",
-                                 draw_matches(image1, image2, f1.keypoints, f2.keypoints, first["pairs"], correct))
+    picture = write_image_atomic(
+        out / "matches.png", draw_matches(image1, image2, f1.keypoints, f2.keypoints, first["pairs"], correct)
+    )
     weights_info = getattr(backends["torch"], "weights", None)
     summary = {
         "pair": str(folder),
-        "weights": None if weights_info is None else {"path": weights_info.path, "sha256": weights_info.sha256,
-                                                      "layout": weights_info.layout},
+        "weights": None
+        if weights_info is None
+        else {"path": weights_info.path, "sha256": weights_info.sha256, "layout": weights_info.layout},
         "runs": [{k: v for k, v in r.items() if k not in ("features", "pairs", "errors")} for r in rows],
         "picture": str(picture),
     }
@@ -96,13 +91,18 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
 
 def format_demo(summary: Dict) -> str:
     stages = ("preprocess", "backend", "softmax", "nms", "descriptors", "total")
-    head = (f"{'backend':<7} {'softmax':<10} {'keypoints':>11} {'matches':>7} {'prec@1px':>8} {'prec@3px':>8}  "
-            + " ".join(f"{s[:6]:>7}" for s in stages) + "   (ms per image)")
+    head = (
+        f"{'backend':<7} {'softmax':<10} {'keypoints':>11} {'matches':>7} {'prec@1px':>8} {'prec@3px':>8}  "
+        + " ".join(f"{s[:6]:>7}" for s in stages)
+        + "   (ms per image)"
+    )
     lines = [f"pair: {summary['pair']}", head]
     for r in summary["runs"]:
         kp = f"{r['keypoints'][0]}/{r['keypoints'][1]}"
         p1, p3 = r.get("precision@1px", float("nan")), r.get("precision@3px", float("nan"))
-        lines.append(f"{r['backend']:<7} {r['softmax']:<10} {kp:>11} {r['matches']:>7} {p1:>8.3f} {p3:>8.3f}  "
-                     + " ".join(f"{r['timings_ms'][s]:>7.2f}" for s in stages))
+        lines.append(
+            f"{r['backend']:<7} {r['softmax']:<10} {kp:>11} {r['matches']:>7} {p1:>8.3f} {p3:>8.3f}  "
+            + " ".join(f"{r['timings_ms'][s]:>7.2f}" for s in stages)
+        )
     lines.append(f"matches drawn in {summary['picture']} (green: within 3 px of the ground truth, red: not)")
     return "\n".join(lines)

@@ -15,13 +15,14 @@ MMA@t (the mean over pairs of the per-pair precision at t) and the pooled matchi
 Conventions follow rpautrat/SuperPoint: "inside" is 0 <= x < W, 0 <= y < H; a pair without any
 correct detection has no localisation error (NaN, left out of the mean).
 """
+
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..runtime.errors import ConfigError
+from ..core.errors import ConfigError
+from ..runtime.matching import match_descriptors
 from .homography import homography_correctness, match_precision, warp_points
-from .matching import match_descriptors
 
 PRECISION_THRESHOLDS = (1.0, 3.0)
 CORRECTNESS_THRESHOLDS = (1.0, 3.0, 5.0)
@@ -31,11 +32,12 @@ def visible(points: np.ndarray, h: np.ndarray, height: int, width: int) -> np.nd
     """Mask [N]: does H map each point (x, y) inside an image of height x width (0 <= x < W, 0 <= y < H)?"""
     warped = warp_points(points, h)
     with np.errstate(invalid="ignore"):
-        return ((warped[:, 0] >= 0) & (warped[:, 0] < width) & (warped[:, 1] >= 0) & (warped[:, 1] < height))
+        return (warped[:, 0] >= 0) & (warped[:, 0] < width) & (warped[:, 1] >= 0) & (warped[:, 1] < height)
 
 
-def shared_top_k(points: np.ndarray, scores: np.ndarray, h: np.ndarray, other_size: Tuple[int, int],
-                 k: Optional[int]) -> np.ndarray:
+def shared_top_k(
+    points: np.ndarray, scores: np.ndarray, h: np.ndarray, other_size: Tuple[int, int], k: Optional[int]
+) -> np.ndarray:
     """Indices of the ``k`` best-scoring points that H maps inside the other image (all if k is None),
     best first; equal scores keep their order."""
     if k is not None and k <= 0:
@@ -73,9 +75,17 @@ def repeatability(kp1: np.ndarray, kp2: np.ndarray, h: np.ndarray, epsilon: floa
     return out
 
 
-def matching_metrics(kp1: np.ndarray, desc1: np.ndarray, kp2: np.ndarray, desc2: np.ndarray, h: np.ndarray,
-                     height: int, width: int, precision_thresholds: Sequence[float] = PRECISION_THRESHOLDS,
-                     correctness_thresholds: Sequence[float] = CORRECTNESS_THRESHOLDS) -> Dict[str, float]:
+def matching_metrics(
+    kp1: np.ndarray,
+    desc1: np.ndarray,
+    kp2: np.ndarray,
+    desc2: np.ndarray,
+    h: np.ndarray,
+    height: int,
+    width: int,
+    precision_thresholds: Sequence[float] = PRECISION_THRESHOLDS,
+    correctness_thresholds: Sequence[float] = CORRECTNESS_THRESHOLDS,
+) -> Dict[str, float]:
     """Mutual-nearest-neighbour matches, their precision@t px and the homography correctness@e px
     (corner error over image 1's height x width) of one pair."""
     m = match_descriptors(desc1, desc2)
@@ -85,19 +95,33 @@ def matching_metrics(kp1: np.ndarray, desc1: np.ndarray, kp2: np.ndarray, desc2:
     return row
 
 
-def pair_metrics(features1, features2, h: np.ndarray, size1: Tuple[int, int], size2: Tuple[int, int],
-                 top_k: Optional[int] = 1000, epsilon: float = 3.0) -> Dict[str, float]:
+def pair_metrics(
+    features1,
+    features2,
+    h: np.ndarray,
+    size1: Tuple[int, int],
+    size2: Tuple[int, int],
+    top_k: Optional[int] = 1000,
+    epsilon: float = 3.0,
+) -> Dict[str, float]:
     """Every metric of one pair from two Features (keypoints, scores, descriptors) of images of
     size1 and size2 (H, W): the shared top-k points, repeatability, localisation error, matching."""
     idx1 = shared_top_k(features1.keypoints, features1.scores, h, size2, top_k)
     idx2 = shared_top_k(features2.keypoints, features2.scores, np.linalg.inv(h), size1, top_k)
     kp1, kp2 = features1.keypoints[idx1], features2.keypoints[idx2]
     rep = repeatability(kp1, kp2, h, epsilon)
-    row = {"keypoints1": len(idx1), "keypoints2": len(idx2), "repeatability": rep["repeatability"],
-           "localisation_error": rep["localisation_error"]}
+    row = {
+        "keypoints1": len(idx1),
+        "keypoints2": len(idx2),
+        "repeatability": rep["repeatability"],
+        "localisation_error": rep["localisation_error"],
+    }
     thresholds = sorted(set(PRECISION_THRESHOLDS) | {float(epsilon)})
-    row.update(matching_metrics(kp1, features1.descriptors[idx1], kp2, features2.descriptors[idx2], h,
-                                size1[0], size1[1], thresholds))
+    row.update(
+        matching_metrics(
+            kp1, features1.descriptors[idx1], kp2, features2.descriptors[idx2], h, size1[0], size1[1], thresholds
+        )
+    )
     return row
 
 
@@ -114,8 +138,11 @@ def aggregate(rows: List[Dict[str, float]], epsilon: float = 3.0) -> Dict[str, f
 
     loc = column("localisation_error")
     matches = column("matches")
-    out = {"pairs": len(rows), "repeatability": float(column("repeatability").mean()),
-           "localisation_error": float(np.mean(loc[np.isfinite(loc)])) if np.isfinite(loc).any() else float("nan")}
+    out = {
+        "pairs": len(rows),
+        "repeatability": float(column("repeatability").mean()),
+        "localisation_error": float(np.mean(loc[np.isfinite(loc)])) if np.isfinite(loc).any() else float("nan"),
+    }
     for e in CORRECTNESS_THRESHOLDS:
         out[f"homography@{e:g}px"] = float(column(f"homography@{e:g}px").mean())
     out["keypoints"] = float(((column("keypoints1") + column("keypoints2")) / 2).mean())

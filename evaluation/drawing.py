@@ -1,4 +1,5 @@
 """Pictures of keypoints and matches, drawn with OpenCV (no matplotlib needed, runs on the board)."""
+
 from typing import Optional
 
 import cv2
@@ -25,8 +26,8 @@ def draw_matches(image1, image2, kp1, kp2, pairs, correct: Optional[np.ndarray] 
     a, b = _bgr(image1), _bgr(image2)
     height = max(a.shape[0], b.shape[0])
     canvas = np.zeros((height, a.shape[1] + b.shape[1], 3), np.uint8)
-    canvas[:a.shape[0], :a.shape[1]] = a
-    canvas[:b.shape[0], a.shape[1]:] = b
+    canvas[: a.shape[0], : a.shape[1]] = a
+    canvas[: b.shape[0], a.shape[1] :] = b
     shift = np.array([a.shape[1], 0])
     for k, (i, j) in enumerate(pairs):
         colour = (255, 128, 0) if correct is None else ((0, 200, 0) if correct[k] else (0, 0, 255))

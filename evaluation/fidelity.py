@@ -15,25 +15,25 @@
   beyond that (``noise_summary``). This measures the measurement's own jitter on these very pairs,
   not the variation between pair sets, and so understates what another set of pairs would show.
 """
+
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from ..core.contract import PLACEMENTS
+from ..core.errors import ModelError, SuperPointDpuError
+from ..core.tensors import dequantize
 from ..quantize.sensitivity import sqnr_db
 from ..runtime.backends import OnnxBackend
 from ..runtime.descriptors import sample_descriptors
 from ..runtime.emulation import EmulationBackend
-from ..runtime.errors import ModelError, SuperPointDpuError
 from ..runtime.pipeline import SuperPoint
-from ..runtime.postprocess import PLACEMENTS
 from ..runtime.preprocess import float_input, preprocess, quantize_input
-from ..runtime.tensors import dequantize
 from .detector_metrics import matching_metrics
 from .paired import PairedDifference, compare, format_differences
 from .stages import format_stages, nearest_distances
-
 
 
 @dataclass
@@ -67,23 +67,48 @@ def tensor_fidelity(fp32: OnnxBackend, int8: EmulationBackend, images: Sequence[
         for role in stats:
             fp = int8.outputs[role].fix_point
             stats[role]["sqnr"].append(sqnr_db(ref[role], dequantize(got[role], fp)))
-            stats[role]["steps"].append(float(np.abs(ref[role] * 2.0 ** fp - got[role]).max()))
-    return {role: {"sqnr_db": float(np.mean(s["sqnr"])), "sqnr_db_min": float(np.min(s["sqnr"])),
-                   "max_error_steps": float(np.max(s["steps"])), "fix_point": int8.outputs[role].fix_point}
-            for role, s in stats.items()}
+            stats[role]["steps"].append(float(np.abs(ref[role] * 2.0**fp - got[role]).max()))
+    return {
+        role: {
+            "sqnr_db": float(np.mean(s["sqnr"])),
+            "sqnr_db_min": float(np.min(s["sqnr"])),
+            "max_error_steps": float(np.max(s["steps"])),
+            "fix_point": int8.outputs[role].fix_point,
+        }
+        for role, s in stats.items()
+    }
 
 
 def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
     row = {"keypoints": (len(features1) + len(features2)) / 2}
-    row.update(matching_metrics(features1.keypoints, features1.descriptors, features2.keypoints,
-                                features2.descriptors, h, height, width, correctness_thresholds=(3.0,)))
+    row.update(
+        matching_metrics(
+            features1.keypoints,
+            features1.descriptors,
+            features2.keypoints,
+            features2.descriptors,
+            h,
+            height,
+            width,
+            correctness_thresholds=(3.0,),
+        )
+    )
     return row
 
 
-def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=(), max_keypoints: int = 1000,
-             sensitivity_images: int = 0, progress: bool = True, rounding: str = "dpu",
-             noise_repeats: int = 0, bars: Optional[Dict[str, float]] = None,
-             stages: bool = False) -> FidelityReport:
+def fidelity(
+    fp32_model,
+    int8_model,
+    images: Sequence[np.ndarray] = (),
+    pairs=(),
+    max_keypoints: int = 1000,
+    sensitivity_images: int = 0,
+    progress: bool = True,
+    rounding: str = "dpu",
+    noise_repeats: int = 0,
+    bars: Optional[Dict[str, float]] = None,
+    stages: bool = False,
+) -> FidelityReport:
     """The full report. ``images``: preprocessed-size arrays at the models' size; ``pairs``:
     HomographyPair objects at that size (evaluation/hpatches.py, ``fit`` mode); ``rounding``
     of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even);
@@ -93,7 +118,7 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
     if noise_repeats < 0:
         raise SuperPointDpuError(f"noise repeats must be 0 or more, got {noise_repeats}")
     fp32 = OnnxBackend(fp32_model)
-    int8 = EmulationBackend(int8_model, softmax_in_model=True, rounding=rounding)
+    int8 = EmulationBackend(int8_model, rounding=rounding)
     if fp32.fixed_size != int8.fixed_size:
         raise ModelError(f"the FP32 model takes {fp32.fixed_size} but the INT8 model {int8.fixed_size}")
     pairs = list(pairs)
@@ -121,11 +146,19 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
             cosines.extend((d8 * f32.descriptors).sum(1).tolist())
         cells.append(f8["ps-sparse"].cells_evaluated)
     report = FidelityReport(
-        str(fp32_model), str(int8_model), rounding, list(int8.fixed_size), len(pre_images), tensors,
+        str(fp32_model),
+        str(int8_model),
+        rounding,
+        list(int8.fixed_size),
+        len(pre_images),
+        tensors,
         {k: float(np.mean(v)) for k, v in agree.items()},
-        {"median": float(np.median(cosines)) if cosines else float("nan"),
-         "mean": float(np.mean(cosines)) if cosines else float("nan")},
-        cells_evaluated=float(np.mean(cells)))
+        {
+            "median": float(np.median(cosines)) if cosines else float("nan"),
+            "mean": float(np.mean(cosines)) if cosines else float("nan"),
+        },
+        cells_evaluated=float(np.mean(cells)),
+    )
     if pairs:
         report.pair_rows, report.pairs = pair_metrics(sp32, sp8, pairs, progress)
         metrics = list(dict.fromkeys(list(PAIRED_METRICS) + list(bars or {})))
@@ -139,21 +172,24 @@ def fidelity(fp32_model, int8_model, images: Sequence[np.ndarray] = (), pairs=()
                 for metric in NOISE_METRICS:
                     report.noise.setdefault(config, {}).setdefault(metric, []).append(m[metric])
     if sensitivity_images:
+        import onnx
+
         from ..quantize.ptq import check_dpu_quantization
         from ..quantize.sensitivity import sensitivity_table
-        import onnx
 
         quantized = check_dpu_quantization(onnx.load(str(int8_model)))
         rows = sensitivity_table(fp32_model, quantized, np.stack(pre_images[:sensitivity_images]), progress)
         report.sensitivity = [r.to_dict() for r in rows]
     if stages:
-        from ..quantize.ptq import check_dpu_quantization
-        from .stages import stage_report
         import onnx
 
+        from ..quantize.ptq import check_dpu_quantization
+        from .stages import stage_report
+
         quantized = check_dpu_quantization(onnx.load(str(int8_model)))
-        report.stages = stage_report(fp32_model, int8_model, quantized, pre_images,
-                                     per_tensor_images=sensitivity_images, progress=progress).to_dict()
+        report.stages = stage_report(
+            fp32_model, int8_model, quantized, pre_images, per_tensor_images=sensitivity_images, progress=progress
+        ).to_dict()
     return report
 
 
@@ -170,8 +206,13 @@ def grey_level_noise(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(image + step / 255.0, 0.0, 1.0).astype(image.dtype)
 
 
-def pair_metrics(sp32: SuperPoint, sp8: SuperPoint, pairs, progress: bool = True,
-                 perturb: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+def pair_metrics(
+    sp32: SuperPoint,
+    sp8: SuperPoint,
+    pairs,
+    progress: bool = True,
+    perturb: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+):
     """(per-pair rows, means per configuration) for FP32 and INT8 x each placement; ``perturb``
     is applied to every image first (FP32 and INT8 see the same perturbed image)."""
     rows = []
@@ -187,30 +228,38 @@ def pair_metrics(sp32: SuperPoint, sp8: SuperPoint, pairs, progress: bool = True
             row[f"int8 {p}"] = _pair_row(a8[p], b8[p], pair.h, height, width)
         rows.append(row)
     configs = [k for k in rows[0] if k != "pair"]
-    means = {c: {m: float(np.mean([r[c][m] for r in rows])) for m in rows[0][c] if m != "corner_error"}
-             for c in configs}
+    means = {
+        c: {m: float(np.mean([r[c][m] for r in rows])) for m in rows[0][c] if m != "corner_error"} for c in configs
+    }
     return rows, means
 
 
 def format_report(report: FidelityReport) -> str:
     t = report.tensors
-    lines = [f"fidelity of {report.int8_model} against {report.fp32_model} at {report.size[0]}x{report.size[1]}, "
-             f"{report.images} images, emulation rounding {report.rounding}",
-             f"semi: SQNR {t['semi']['sqnr_db']:.1f} dB (min {t['semi']['sqnr_db_min']:.1f}), max error "
-             f"{t['semi']['max_error_steps']:.0f} steps of 2^{-t['semi']['fix_point']}",
-             f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
-             f"{t['desc']['max_error_steps']:.0f} steps of 2^{-t['desc']['fix_point']}",
-             "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}".format(
-                 report.keypoints["int8_within_1px"], report.keypoints["int8_within_3px"],
-                 report.keypoints["fp32_within_1px"], report.keypoints["fp32_within_3px"]),
-             f"descriptor cosine at FP32 keypoints: median {report.descriptor_cosine['median']:.3f}, "
-             f"mean {report.descriptor_cosine['mean']:.3f}; ps-sparse evaluated "
-             f"{100 * report.cells_evaluated:.1f} % of the INT8 cells"]
+    lines = [
+        f"fidelity of {report.int8_model} against {report.fp32_model} at {report.size[0]}x{report.size[1]}, "
+        f"{report.images} images, emulation rounding {report.rounding}",
+        f"semi: SQNR {t['semi']['sqnr_db']:.1f} dB (min {t['semi']['sqnr_db_min']:.1f}), max error "
+        f"{t['semi']['max_error_steps']:.0f} steps of 2^{-t['semi']['fix_point']}",
+        f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
+        f"{t['desc']['max_error_steps']:.0f} steps of 2^{-t['desc']['fix_point']}",
+        "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}".format(
+            report.keypoints["int8_within_1px"],
+            report.keypoints["int8_within_3px"],
+            report.keypoints["fp32_within_1px"],
+            report.keypoints["fp32_within_3px"],
+        ),
+        f"descriptor cosine at FP32 keypoints: median {report.descriptor_cosine['median']:.3f}, "
+        f"mean {report.descriptor_cosine['mean']:.3f}; ps-sparse evaluated "
+        f"{100 * report.cells_evaluated:.1f} % of the INT8 cells",
+    ]
     if report.pairs:
         lines.append(f"{'configuration':<16} {'matches':>8} {'prec@1px':>9} {'prec@3px':>9} {'H@3px':>7}")
         for config, m in report.pairs.items():
-            lines.append(f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>9.3f} {m['precision@3px']:>9.3f} "
-                         f"{m['homography@3px']:>7.3f}")
+            lines.append(
+                f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>9.3f} {m['precision@3px']:>9.3f} "
+                f"{m['homography@3px']:>7.3f}"
+            )
     if report.paired:
         lines.append("INT8 against FP32 on the same pairs (paired bootstrap over sequences, evaluation/paired.py):")
         lines += ["  " + line for line in format_differences([PairedDifference(**d) for d in report.paired])]
@@ -236,8 +285,12 @@ def noise_summary(report: FidelityReport) -> Dict[str, Dict[str, Dict[str, float
     for config, metrics in report.noise.items():
         for metric, values in metrics.items():
             runs = [report.pairs[config][metric]] + list(values)
-            out.setdefault(config, {})[metric] = {"mean": float(np.mean(runs)), "min": float(np.min(runs)),
-                                                  "max": float(np.max(runs)), "runs": len(runs)}
+            out.setdefault(config, {})[metric] = {
+                "mean": float(np.mean(runs)),
+                "min": float(np.min(runs)),
+                "max": float(np.max(runs)),
+                "runs": len(runs),
+            }
     for config in out:
         for metric in out[config]:
             out[config][metric]["vs_fp32"] = out[config][metric]["mean"] - out["fp32"][metric]["mean"]
@@ -247,9 +300,11 @@ def noise_summary(report: FidelityReport) -> Dict[str, Dict[str, Dict[str, float
 def format_noise(report: FidelityReport) -> List[str]:
     summary = noise_summary(report)
     runs = next(iter(next(iter(summary.values())).values()))["runs"]
-    lines = [f"noise floor: the pairs as they are and {runs - 1} times with every pixel moved by -1/0/+1 grey "
-             f"level (mean [min-max] over {runs} runs; vs fp32: difference of the means)",
-             f"{'configuration':<16} {'prec@3px':>22} {'vs fp32':>8} {'H@3px':>22} {'vs fp32':>8}"]
+    lines = [
+        f"noise floor: the pairs as they are and {runs - 1} times with every pixel moved by -1/0/+1 grey "
+        f"level (mean [min-max] over {runs} runs; vs fp32: difference of the means)",
+        f"{'configuration':<16} {'prec@3px':>22} {'vs fp32':>8} {'H@3px':>22} {'vs fp32':>8}",
+    ]
     for config, m in summary.items():
         cells = []
         for metric in NOISE_METRICS:

@@ -1,30 +1,48 @@
 """The tables of docs/HELD_OUT.md from a folder of results (``evaluation/held_out.sh`` writes one).
 
 The folder holds ``<set>_<name>.json`` reports of ``eval hpatches`` (``fp32`` for the float model, the anchors,
-and INT8 models evaluated with ``--softmax ps dpu``) and optionally ``fid_<references>_<name>.json`` reports of
+and INT8 models evaluated with ``--softmax ps ps-int8``; older reports say ``dpu``) and optionally
+``fid_<references>_<name>.json`` reports of
 ``fidelity``. Three markdown tables come out: the means per set and configuration; each INT8 model against FP32
-(and its ``dpu`` placement against ``ps``) per set and pooled over the sets, with the paired 95 % interval of
+(and its ``ps-int8`` placement against ``ps``) per set and pooled over the sets, with the paired 95 % interval of
 the difference (``evaluation/paired.py``: bootstrap over sequences, pooled sets keep their sequences apart), the
 one-sided bound of the loss, a verdict per bar and the matches kept; and the FP32 keypoints kept per reference
 set.
 """
+
 import json
 from pathlib import Path
 from typing import Dict, List, Optional
 
-from ..runtime.errors import ConfigError
+from ..core.contract import placement_name
+from ..core.errors import ConfigError
 from .paired import compare
 
 SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v")
 REFERENCES = ("real", "outdoor", "indoor")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
-LABELS = {"fp32": "FP32", "sift": "SIFT", "orb": "ORB", "ptq": "PTQ default", "ptq_bc": "PTQ + bias correction",
-          "adaround": "PTQ + AdaRound", "qat8": "QAT INT8, defaults", "qat8_d4": "QAT INT8, distillation 4",
-          "qat4": "QAT INT4, distillation 4"}
-MEANS = (("keypoints", "kp", ".0f"), ("repeatability", "rep", ".3f"), ("localisation_error", "loc px", ".3f"),
-         ("homography@1px", "H@1", ".3f"), ("homography@3px", "H@3", ".3f"), ("homography@5px", "H@5", ".3f"),
-         ("MMA@3px", "prec@3 (pairs)", ".3f"), ("matching_precision", "pooled prec@3", ".3f"),
-         ("matches", "matches", ".1f"))
+LABELS = {
+    "fp32": "FP32",
+    "sift": "SIFT",
+    "orb": "ORB",
+    "ptq": "PTQ default",
+    "ptq_bc": "PTQ + bias correction",
+    "adaround": "PTQ + AdaRound",
+    "qat8": "QAT INT8, defaults",
+    "qat8_d4": "QAT INT8, distillation 4",
+    "qat4": "QAT INT4, distillation 4",
+}
+MEANS = (
+    ("keypoints", "kp", ".0f"),
+    ("repeatability", "rep", ".3f"),
+    ("localisation_error", "loc px", ".3f"),
+    ("homography@1px", "H@1", ".3f"),
+    ("homography@3px", "H@3", ".3f"),
+    ("homography@5px", "H@5", ".3f"),
+    ("MMA@3px", "prec@3 (pairs)", ".3f"),
+    ("matching_precision", "pooled prec@3", ".3f"),
+    ("matches", "matches", ".1f"),
+)
 
 
 def _order(name: str):
@@ -42,7 +60,7 @@ def discover(folder: Path):
     sets = [s for s in SETS if (folder / f"{s}_fp32.json").is_file()]
     if not sets:
         raise ConfigError(f"{folder} holds no <set>_fp32.json report (sets: {', '.join(SETS)})")
-    names = sorted({p.stem[len(s) + 1:] for s in sets for p in folder.glob(f"{s}_*.json")} - {"fp32"})
+    names = sorted({p.stem[len(s) + 1 :] for s in sets for p in folder.glob(f"{s}_*.json")} - {"fp32"})
     complete = [n for n in names if all((folder / f"{s}_{n}.json").is_file() for s in sets)]
     int8 = [n for n in complete if any(c.startswith("int8 ") for c in _load(folder, f"{sets[0]}_{n}")["means"])]
     return sets, sorted(int8, key=_order), sorted((n for n in complete if n not in int8), key=_order)
@@ -50,6 +68,11 @@ def discover(folder: Path):
 
 def label(name: str) -> str:
     return LABELS.get(name, name)
+
+
+def _placement(config: str) -> str:
+    """The placement of a report's "BACKEND PLACEMENT" key, by its canonical name (reports may say dpu)."""
+    return placement_name(config.split(" ", 1)[-1])
 
 
 def _rows(folder: Path, sets, models) -> List[dict]:
@@ -62,7 +85,7 @@ def _rows(folder: Path, sets, models) -> List[dict]:
             for m in models:
                 for config, v in reports[m].get(pair, {}).items():
                     if isinstance(v, dict):
-                        row[f"{m} {config.split(' ', 1)[-1]}"] = v
+                        row[f"{m} {_placement(config)}"] = v
             out.append(row)
     return out
 
@@ -73,7 +96,7 @@ def means_table(folder: Path) -> List[str]:
     for s in sets:
         for m in ["fp32"] + int8 + anchors:
             for config, v in _load(folder, f"{s}_{m}")["means"].items():
-                name = f"{label(m)}, `{config.split(' ', 1)[1]}`" if m in int8 else label(m)
+                name = f"{label(m)}, `{_placement(config)}`" if m in int8 else label(m)
                 lines.append(f"| {s} | {name} | " + " | ".join(format(v[k], f) for k, _, f in MEANS) + " |")
     return lines
 
@@ -82,42 +105,58 @@ def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[
     sets, int8, _ = discover(folder)
     bars = bars or {}
     metrics = ["prec@3", "H@3"]
-    head = "| set | INT8 model, placement | " + " | ".join(
-        f"{m} difference [95 %] | loss bound | verdict ({bars[m]:g})" if m in bars else f"{m} difference [95 %] | loss bound"
-        for m in metrics) + " | matches kept [95 %] |"
+    head = (
+        "| set | INT8 model, placement | "
+        + " | ".join(
+            f"{m} difference [95 %] | loss bound | verdict ({bars[m]:g})"
+            if m in bars
+            else f"{m} difference [95 %] | loss bound"
+            for m in metrics
+        )
+        + " | matches kept [95 %] |"
+    )
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     groups = [(s, [s]) for s in sets] + ([("pooled", sets)] if len(sets) > 1 else [])
     for name, members in groups:
         rows = _rows(folder, members, int8)
         for m in int8:
-            for placement, reference in (("ps", "fp32"), ("dpu", "fp32"), ("dpu", f"{m} ps")):
+            for placement, reference in (("ps", "fp32"), ("ps-int8", "fp32"), ("ps-int8", f"{m} ps")):
                 diffs = {d.metric: d for d in compare(rows, reference, f"{m} {placement}", metrics + ["matches"], bars)}
                 cells = []
                 for metric in metrics:
                     d = diffs[metric]
-                    cells.append(f"{d.difference:+.3f} [{d.low:+.3f}, {d.high:+.3f}] | {d.loss_bound:.3f}"
-                                 + (f" | {d.verdict}" if metric in bars else ""))
+                    cells.append(
+                        f"{d.difference:+.3f} [{d.low:+.3f}, {d.high:+.3f}] | {d.loss_bound:.3f}"
+                        + (f" | {d.verdict}" if metric in bars else "")
+                    )
                 k = diffs["matches"]
-                kept = f"{k.value_b / k.value_a:.0%} [{(k.value_a + k.low) / k.value_a:.0%}, " \
-                       f"{(k.value_a + k.high) / k.value_a:.0%}]"
+                kept = (
+                    f"{k.value_b / k.value_a:.0%} [{(k.value_a + k.low) / k.value_a:.0%}, "
+                    f"{(k.value_a + k.high) / k.value_a:.0%}]"
+                )
                 what = f"{label(m)}, `{placement}`" + ("" if reference == "fp32" else " vs `ps`")
                 lines.append(f"| {name} | {what} | " + " | ".join(cells) + f" | {kept} |")
     return lines
 
 
 def kept_table(folder: Path) -> List[str]:
-    lines = ["| references | model | FP32 points with an INT8 point within 1 / 3 px (10th percentile at 1 px) | "
-             "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) |", "|---|---|---|---|---|"]
+    lines = [
+        "| references | model | FP32 points with an INT8 point within 1 / 3 px (10th percentile at 1 px) | "
+        "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) |",
+        "|---|---|---|---|---|",
+    ]
     for r in REFERENCES:
-        names = {p: p.stem[len(r) + 5:] for p in folder.glob(f"fid_{r}_*.json") if p.is_file()}
+        names = {p: p.stem[len(r) + 5 :] for p in folder.glob(f"fid_{r}_*.json") if p.is_file()}
         for path in sorted(names, key=lambda p: _order(names[p])):
             report = json.loads(path.read_text())
             k, c = report["keypoints"], report["descriptor_cosine"]
             rows = report.get("stages", {}).get("rows", [])
             p10 = f" ({rows[-1]['keypoints_kept_p10']:.3f})" if rows else ""
-            lines.append(f"| {r} ({report['images']}) | {label(names[path])} | {k['fp32_within_1px']:.3f} / "
-                         f"{k['fp32_within_3px']:.3f}{p10} | {k['int8_within_1px']:.3f} / {k['int8_within_3px']:.3f} | "
-                         f"{c['median']:.3f} |")
+            lines.append(
+                f"| {r} ({report['images']}) | {label(names[path])} | {k['fp32_within_1px']:.3f} / "
+                f"{k['fp32_within_3px']:.3f}{p10} | {k['int8_within_1px']:.3f} / {k['int8_within_3px']:.3f} | "
+                f"{c['median']:.3f} |"
+            )
     return lines if len(lines) > 2 else []
 
 

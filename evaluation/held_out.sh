@@ -50,7 +50,7 @@ for set in real outdoor_v outdoor_i indoor_v; do
   run "$set" fp32 --backend torch
   run "$set" sift --detector sift
   run "$set" orb --detector orb
-  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps dpu; done
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps ps-int8; done
 done
 
 # 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)

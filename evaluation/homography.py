@@ -1,10 +1,12 @@
 """Homographies: reading HPatches-style H files, warping points, and match precision against ground truth."""
+
 from pathlib import Path
 from typing import Dict, Sequence
 
 import numpy as np
 
-from ..runtime.errors import SuperPointDpuError
+from ..core.errors import SuperPointDpuError
+from ..core.geometry import warp_points
 
 
 class HomographyError(SuperPointDpuError, ValueError):
@@ -26,14 +28,6 @@ def read_homography(path) -> np.ndarray:
     return h
 
 
-def warp_points(points: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Points [N, 2] (x, y) mapped by H (points at infinity become inf)."""
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    homog = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ h.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return homog[:, :2] / homog[:, 2:3]
-
-
 def match_errors(kp1: np.ndarray, kp2: np.ndarray, pairs: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Reprojection error ||H x1 - x2|| in image-2 pixels of each matched pair."""
     if len(pairs) == 0:
@@ -46,7 +40,6 @@ def match_precision(kp1, kp2, pairs, h, thresholds: Sequence[float] = (1.0, 3.0)
     """Fraction of matches within each threshold of the ground truth (0 when there are none)."""
     errors = match_errors(np.asarray(kp1), np.asarray(kp2), np.asarray(pairs), h)
     return {f"precision@{t:g}px": float(np.mean(errors <= t)) if len(errors) else 0.0 for t in thresholds}
-
 
 
 def corner_error(h_est: np.ndarray, h_gt: np.ndarray, height: int, width: int) -> float:
@@ -67,8 +60,9 @@ def estimate_homography(kp1: np.ndarray, kp2: np.ndarray, pairs: np.ndarray, rep
     return h
 
 
-def homography_correctness(kp1, kp2, pairs, h_gt, height: int, width: int,
-                           thresholds: Sequence[float] = (1.0, 3.0, 5.0)) -> Dict[str, float]:
+def homography_correctness(
+    kp1, kp2, pairs, h_gt, height: int, width: int, thresholds: Sequence[float] = (1.0, 3.0, 5.0)
+) -> Dict[str, float]:
     """1.0/0.0 per threshold e: is the corner error of the RANSAC estimate <= e (image 1's size)."""
     h = estimate_homography(kp1, kp2, np.asarray(pairs))
     err = corner_error(h, h_gt, height, width) if h is not None else float("inf")

@@ -5,14 +5,15 @@ Reads the real HPatches release unchanged and ``shared/data/homography``. Two in
 needs no change) and ``fit`` (resize to cover HxW with the aspect ratio kept, centre crop; H is
 adapted to H' = T2 H T1^-1).
 """
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, List, Optional, Tuple
 
 import numpy as np
 
-from ..runtime.errors import SuperPointDpuError
-from ..runtime.io import read_image
+from ..core.errors import SuperPointDpuError
+from ..core.io import read_image
 from ..runtime.preprocess import fit_to_size
 from .homography import read_homography
 
@@ -52,8 +53,9 @@ def list_pairs(root) -> List[Tuple[str, Path, Path, Path]]:
         first = _image(folder, "1")
         if first is None:
             continue
-        for h_file in sorted(folder.glob("H_1_*"), key=lambda p: int(p.name.split("_")[-1])
-                             if p.name.split("_")[-1].isdigit() else 0):
+        for h_file in sorted(
+            folder.glob("H_1_*"), key=lambda p: int(p.name.split("_")[-1]) if p.name.split("_")[-1].isdigit() else 0
+        ):
             k = h_file.name.split("_")[-1]
             other = _image(folder, k)
             if other is not None:

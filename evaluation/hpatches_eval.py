@@ -10,6 +10,7 @@ Resize modes (EVALUATION.md): ``fit`` to HxW (aspect ratio kept, centre crop, H 
 default, 480x640 or the size of a fixed-size model) or ``native`` (as stored; the pipeline crops
 to multiples of 8 and keeps the offset, so H is unchanged).
 """
+
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -18,9 +19,9 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 from tqdm import tqdm
 
-from ..runtime.errors import ConfigError
-from ..runtime.io import write_json_atomic
-from ..runtime.postprocess import PLACEMENTS
+from ..core.contract import PLACEMENT_ALIASES, PLACEMENTS, placement_name
+from ..core.errors import ConfigError
+from ..core.io import write_json_atomic
 from .detector_metrics import CORRECTNESS_THRESHOLDS, aggregate, pair_metrics
 from .hpatches import list_pairs, load_pair
 
@@ -70,15 +71,19 @@ def resolve_size(requested: Size, fixed: Optional[Tuple[int, int]]) -> Optional[
         return tuple(fixed) if fixed is not None else DEFAULT_SIZE
     if requested == "native":
         if fixed is not None:
-            raise ConfigError(f"this model is fixed at {fixed[0]}x{fixed[1]} (HxW) and cannot run the images at "
-                              f"their native size; drop --size native (the pairs are then fitted to the model)")
+            raise ConfigError(
+                f"this model is fixed at {fixed[0]}x{fixed[1]} (HxW) and cannot run the images at "
+                f"their native size; drop --size native (the pairs are then fitted to the model)"
+            )
         return None
     height, width = requested
     if height <= 0 or width <= 0 or height % 8 or width % 8:
         raise ConfigError(f"the evaluation size must be positive multiples of 8 (HxW), got {height}x{width}")
     if fixed is not None and (height, width) != tuple(fixed):
-        raise ConfigError(f"this model is fixed at {fixed[0]}x{fixed[1]} (HxW) but --size {height}x{width} was "
-                          f"asked for; use --size {fixed[0]}x{fixed[1]} or a model of that size")
+        raise ConfigError(
+            f"this model is fixed at {fixed[0]}x{fixed[1]} (HxW) but --size {height}x{width} was "
+            f"asked for; use --size {fixed[0]}x{fixed[1]} or a model of that size"
+        )
     return height, width
 
 
@@ -113,16 +118,26 @@ def _open_cache(cache, settings: Dict) -> Optional[Path]:
         saved = json.loads(meta.read_text())
         if saved != settings:
             changed = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
-            raise ConfigError(f"the cache {cache} holds rows of another run (different {', '.join(changed)}); "
-                              "remove it, or give another --cache")
+            raise ConfigError(
+                f"the cache {cache} holds rows of another run (different {', '.join(changed)}); "
+                "remove it, or give another --cache"
+            )
     else:
         write_json_atomic(meta, settings)
     return cache
 
 
-def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size = None, top_k: int = 1000,
-                      epsilon: float = 3.0, progress: bool = True, model: Optional[str] = None,
-                      cache=None) -> HpatchesReport:
+def evaluate_hpatches(
+    sp,
+    root,
+    placements: Sequence[str] = ("ps",),
+    size: Size = None,
+    top_k: int = 1000,
+    epsilon: float = 3.0,
+    progress: bool = True,
+    model: Optional[str] = None,
+    cache=None,
+) -> HpatchesReport:
     """Score ``sp`` (a SuperPoint pipeline; set max_keypoints=None so that the top-k comes after the
     shared-points filter) on every pair under ``root`` for each placement.
 
@@ -130,8 +145,8 @@ def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size 
     features are reused for every pair of the sequence, and for any other sequence with the same image).
     With ``cache`` (a folder) every pair's row is written there atomically as it is done, and a run that was
     interrupted takes up where it stopped."""
-    placements = list(dict.fromkeys(placements))
-    bad = [p for p in placements if p not in PLACEMENTS]
+    bad = [p for p in placements if PLACEMENT_ALIASES.get(p, p) not in PLACEMENTS]
+    placements = list(dict.fromkeys(placement_name(p) for p in placements if p not in bad))
     if not placements or bad:
         raise ConfigError(f"softmax placements must be among {PLACEMENTS}, got {list(placements)}")
     if top_k <= 0:
@@ -145,10 +160,27 @@ def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size 
     else:  # an anchor detector (evaluation/anchors.py): one configuration, named after it
         placements, configs = placements[:1], [backend]
     entries = list_pairs(root)
-    report = HpatchesReport(str(root), backend, model, "native" if fit is None else "fit",
-                            None if fit is None else list(fit), top_k, float(epsilon), configs)
-    cache = _open_cache(cache, {"root": str(Path(root).resolve()), "configurations": configs, "model": model,
-                                "size": None if fit is None else list(fit), "top_k": top_k, "epsilon": epsilon})
+    report = HpatchesReport(
+        str(root),
+        backend,
+        model,
+        "native" if fit is None else "fit",
+        None if fit is None else list(fit),
+        top_k,
+        float(epsilon),
+        configs,
+    )
+    cache = _open_cache(
+        cache,
+        {
+            "root": str(Path(root).resolve()),
+            "configurations": configs,
+            "model": model,
+            "size": None if fit is None else list(fit),
+            "top_k": top_k,
+            "epsilon": epsilon,
+        },
+    )
     references: Dict[str, dict] = {}
     # Run the sequences that share a reference image (i_X and v_X of pairs make) one after the other.
     order = sorted(range(len(entries)), key=lambda i: (_stem(entries[i][0]), i))
@@ -183,37 +215,53 @@ def evaluate_hpatches(sp, root, placements: Sequence[str] = ("ps",), size: Size 
 
 def _mean_line(label: str, m: Dict[str, float]) -> str:
     hom = " ".join(f"{m[f'homography@{e:g}px']:>6.3f}" for e in CORRECTNESS_THRESHOLDS)
-    return (f"{label:<18} {m['pairs']:>5} {m['keypoints']:>7.1f} {m['repeatability']:>6.3f} "
-            f"{m['localisation_error']:>6.3f} {hom} {m['matching_precision']:>6.3f} {m['matches']:>7.1f} "
-            f"{m['MMA@1px']:>6.3f} {m['MMA@3px']:>6.3f}")
+    return (
+        f"{label:<18} {m['pairs']:>5} {m['keypoints']:>7.1f} {m['repeatability']:>6.3f} "
+        f"{m['localisation_error']:>6.3f} {hom} {m['matching_precision']:>6.3f} {m['matches']:>7.1f} "
+        f"{m['MMA@1px']:>6.3f} {m['MMA@3px']:>6.3f}"
+    )
 
 
 def format_report(report: HpatchesReport, per_pair: bool = True) -> str:
     """The per-pair table (optional), the means per configuration and subset, and the paper's anchors."""
-    where = "native size (crop to multiples of 8)" if report.size is None else \
-        f"fitted to {report.size[0]}x{report.size[1]} (aspect kept, centre crop)"
-    lines = [f"HPatches metrics on {report.root}: {len(report.rows)} pairs, {where}, top-{report.top_k} shared "
-             f"points, eps {report.epsilon:g} px, backend {report.backend}"
-             + (f" ({report.model})" if report.model else "")]
+    where = (
+        "native size (crop to multiples of 8)"
+        if report.size is None
+        else f"fitted to {report.size[0]}x{report.size[1]} (aspect kept, centre crop)"
+    )
+    lines = [
+        f"HPatches metrics on {report.root}: {len(report.rows)} pairs, {where}, top-{report.top_k} shared "
+        f"points, eps {report.epsilon:g} px, backend {report.backend}" + (f" ({report.model})" if report.model else "")
+    ]
     if per_pair:
-        lines.append(f"{'pair':<28} {'configuration':<18} {'kp1':>5} {'kp2':>5} {'rep':>6} {'loc':>6} "
-                     f"{'H@3':>4} {'matches':>7} {'prec@' + format(report.epsilon, 'g'):>7}")
+        lines.append(
+            f"{'pair':<28} {'configuration':<18} {'kp1':>5} {'kp2':>5} {'rep':>6} {'loc':>6} "
+            f"{'H@3':>4} {'matches':>7} {'prec@' + format(report.epsilon, 'g'):>7}"
+        )
         eps_key = f"precision@{report.epsilon:g}px"
         for row in report.rows:
             for config in report.configurations:
                 r = row[config]
-                lines.append(f"{row['pair']:<28} {config:<18} {r['keypoints1']:>5} {r['keypoints2']:>5} "
-                             f"{r['repeatability']:>6.3f} {r['localisation_error']:>6.3f} "
-                             f"{r['homography@3px']:>4.0f} {r['matches']:>7} {r[eps_key]:>7.3f}")
-    head = (f"{'mean':<18} {'pairs':>5} {'kp':>7} {'rep':>6} {'loc':>6} "
-            + " ".join(f"{'H@' + format(e, 'g'):>6}" for e in CORRECTNESS_THRESHOLDS)
-            + f" {'prec':>6} {'matches':>7} {'MMA@1':>6} {'MMA@3':>6}")
+                lines.append(
+                    f"{row['pair']:<28} {config:<18} {r['keypoints1']:>5} {r['keypoints2']:>5} "
+                    f"{r['repeatability']:>6.3f} {r['localisation_error']:>6.3f} "
+                    f"{r['homography@3px']:>4.0f} {r['matches']:>7} {r[eps_key]:>7.3f}"
+                )
+    head = (
+        f"{'mean':<18} {'pairs':>5} {'kp':>7} {'rep':>6} {'loc':>6} "
+        + " ".join(f"{'H@' + format(e, 'g'):>6}" for e in CORRECTNESS_THRESHOLDS)
+        + f" {'prec':>6} {'matches':>7} {'MMA@1':>6} {'MMA@3':>6}"
+    )
     lines.append(head)
     lines.extend(_mean_line(c, m) for c, m in report.means.items())
     for subset, means in report.subsets.items():
         lines.extend(_mean_line(f"{c} ({subset[0]})", m) for c, m in means.items())
-    lines.append("rep: repeatability; loc: localisation error [px]; H@e: homography correctness; prec: pooled "
-                 "matching precision at eps; MMA@t: mean over pairs of the fraction of matches within t px")
-    lines.append("paper Table I (HPatches, 640x480, MagicLeap weights; other weights and pairs than here): "
-                 + "; ".join(f"{k} rep {v[0]:.3f}, loc {v[1]:.2f} px, H@3 {v[2]:.2f}" for k, v in PAPER_TABLE_I.items()))
+    lines.append(
+        "rep: repeatability; loc: localisation error [px]; H@e: homography correctness; prec: pooled "
+        "matching precision at eps; MMA@t: mean over pairs of the fraction of matches within t px"
+    )
+    lines.append(
+        "paper Table I (HPatches, 640x480, MagicLeap weights; other weights and pairs than here): "
+        + "; ".join(f"{k} rep {v[0]:.3f}, loc {v[1]:.2f} px, H@3 {v[2]:.2f}" for k, v in PAPER_TABLE_I.items())
+    )
     return "\n".join(lines)

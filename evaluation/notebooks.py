@@ -1,12 +1,13 @@
 """Settings the notebooks share: full-size runs by default, small inputs when $SUPERPOINT_DPU_NOTEBOOK_QUICK is set
 (the test suite executes every notebook that way), and the data each one uses (bundled, or a path from the
 environment). The notebooks read these and call the package; they hold no logic of their own."""
+
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Optional, Tuple
 
-from .data import sample_path
+from ..core.artifacts import sample_path
 
 QUICK_ENV = "SUPERPOINT_DPU_NOTEBOOK_QUICK"
 SEQUENCE_ENV = "SUPERPOINT_DPU_SEQUENCE"  # a TUM-format sequence folder for notebook 03

@@ -11,6 +11,7 @@ calibration), so distortion and ICL-NUIM's negative fy need no special case. A s
 be estimated (too few matches, too few points with depth, RANSAC failure) keeps the last motion
 and is reported as failed, never silently replaced by the identity.
 """
+
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -18,10 +19,10 @@ from typing import Dict, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from ..runtime.errors import ConfigError, ImageError
-from ..runtime.io import read_image, write_json_atomic
+from ..core.errors import ConfigError, ImageError
+from ..core.io import read_image, write_json_atomic
+from ..runtime.matching import match_descriptors
 from ..runtime.preprocess import fit_to_size
-from .matching import match_descriptors
 from .plots import plot_rpy, plot_trajectory
 from .sequences import Camera, Sequence, Trajectory, write_tum_trajectory
 from .trajectory_metrics import TrajectoryMetricsError, aligned_estimate, evaluate_trajectory, frame_rate_of
@@ -46,11 +47,15 @@ class OdometryConfig:
         if self.mode not in MODES:
             raise ConfigError(f"odometry mode must be one of {MODES}, got {self.mode!r}")
         if self.reprojection_px <= 0 or self.iterations < 1 or not 0 < self.confidence < 1:
-            raise ConfigError(f"RANSAC needs reprojection_px > 0, iterations >= 1 and 0 < confidence < 1, got "
-                              f"{self.reprojection_px}, {self.iterations}, {self.confidence}")
+            raise ConfigError(
+                f"RANSAC needs reprojection_px > 0, iterations >= 1 and 0 < confidence < 1, got "
+                f"{self.reprojection_px}, {self.iterations}, {self.confidence}"
+            )
         if self.min_points < 6 or self.min_inliers < 6:
-            raise ConfigError(f"min_points and min_inliers must be at least 6 (EPnP and the essential matrix "
-                              f"need that many), got {self.min_points} and {self.min_inliers}")
+            raise ConfigError(
+                f"min_points and min_inliers must be at least 6 (EPnP and the essential matrix "
+                f"need that many), got {self.min_points} and {self.min_inliers}"
+            )
 
 
 @dataclass
@@ -84,8 +89,13 @@ class OdometryResult:
         return [s for s in self.steps if not s.ok]
 
     def summary(self) -> Dict:
-        return {"mode": self.mode, "start": self.start, "frames": len(self.trajectory),
-                "failed_steps": len(self.failures), "steps": [asdict(s) for s in self.steps]}
+        return {
+            "mode": self.mode,
+            "start": self.start,
+            "frames": len(self.trajectory),
+            "failed_steps": len(self.failures),
+            "steps": [asdict(s) for s in self.steps],
+        }
 
 
 class StepFailure(Exception):
@@ -156,8 +166,9 @@ def _rigid(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return motion
 
 
-def pnp_motion(points3d: np.ndarray, normalised2d: np.ndarray, camera: Camera,
-               config: OdometryConfig) -> Tuple[np.ndarray, int]:
+def pnp_motion(
+    points3d: np.ndarray, normalised2d: np.ndarray, camera: Camera, config: OdometryConfig
+) -> Tuple[np.ndarray, int]:
     """(T_j_i, inliers): the motion taking frame i's 3-D points [N, 3] to frame j, from their normalised
     positions in frame j [N, 2]. EPnP in RANSAC, then Levenberg-Marquardt on the inliers."""
     if len(points3d) < config.min_points:
@@ -166,9 +177,15 @@ def pnp_motion(points3d: np.ndarray, normalised2d: np.ndarray, camera: Camera,
     img = np.ascontiguousarray(normalised2d, np.float64).reshape(-1, 1, 2)
     eye = np.eye(3)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        obj, img, eye, None, iterationsCount=config.iterations,
-        reprojectionError=_threshold(camera, config.reprojection_px), confidence=config.confidence,
-        flags=cv2.SOLVEPNP_EPNP)
+        obj,
+        img,
+        eye,
+        None,
+        iterationsCount=config.iterations,
+        reprojectionError=_threshold(camera, config.reprojection_px),
+        confidence=config.confidence,
+        flags=cv2.SOLVEPNP_EPNP,
+    )
     count = 0 if inliers is None else len(inliers)
     if not ok or count < config.min_inliers:
         raise StepFailure(f"PnP RANSAC found {count} inliers among {len(points3d)} points, need {config.min_inliers}")
@@ -177,35 +194,45 @@ def pnp_motion(points3d: np.ndarray, normalised2d: np.ndarray, camera: Camera,
     return _rigid(cv2.Rodrigues(rvec)[0], tvec), count
 
 
-def essential_motion(normalised_i: np.ndarray, normalised_j: np.ndarray, camera: Camera,
-                     config: OdometryConfig) -> Tuple[np.ndarray, int, np.ndarray]:
+def essential_motion(
+    normalised_i: np.ndarray, normalised_j: np.ndarray, camera: Camera, config: OdometryConfig
+) -> Tuple[np.ndarray, int, np.ndarray]:
     """(T_j_i with a unit translation, inlier count, inlier mask [N]) from normalised matches [N, 2]."""
     if len(normalised_i) < config.min_points:
         raise StepFailure(f"{len(normalised_i)} matches, need {config.min_points}")
     p1 = np.ascontiguousarray(normalised_i, np.float64)
     p2 = np.ascontiguousarray(normalised_j, np.float64)
-    essential, mask = cv2.findEssentialMat(p1, p2, focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC,
-                                           prob=config.confidence,
-                                           threshold=_threshold(camera, config.reprojection_px),
-                                           maxIters=config.iterations)
+    essential, mask = cv2.findEssentialMat(
+        p1,
+        p2,
+        focal=1.0,
+        pp=(0.0, 0.0),
+        method=cv2.RANSAC,
+        prob=config.confidence,
+        threshold=_threshold(camera, config.reprojection_px),
+        maxIters=config.iterations,
+    )
     if essential is None or essential.shape != (3, 3):
         raise StepFailure(f"no unique essential matrix from {len(p1)} matches")
     count, rotation, translation, mask = cv2.recoverPose(essential, p1, p2, focal=1.0, pp=(0.0, 0.0), mask=mask)
     if count < config.min_inliers:
-        raise StepFailure(f"{count} matches pass the essential-matrix check in front of both cameras, "
-                          f"need {config.min_inliers}")
+        raise StepFailure(
+            f"{count} matches pass the essential-matrix check in front of both cameras, need {config.min_inliers}"
+        )
     return _rigid(rotation, translation), int(count), mask.reshape(-1) > 0
 
 
-def triangulated_distances(normalised_i: np.ndarray, normalised_j: np.ndarray,
-                           motion: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def triangulated_distances(
+    normalised_i: np.ndarray, normalised_j: np.ndarray, motion: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
     """Distances [N] of the triangulated matches from camera i and from camera j (units of the motion's
     translation); NaN where a point is not in front of both cameras."""
     if not len(normalised_i):
         return np.zeros(0), np.zeros(0)
     proj_i = np.hstack([np.eye(3), np.zeros((3, 1))])
-    homog = cv2.triangulatePoints(proj_i, motion[:3], np.ascontiguousarray(normalised_i.T),
-                                  np.ascontiguousarray(normalised_j.T))
+    homog = cv2.triangulatePoints(
+        proj_i, motion[:3], np.ascontiguousarray(normalised_i.T), np.ascontiguousarray(normalised_j.T)
+    )
     with np.errstate(divide="ignore", invalid="ignore"):
         x_i = homog[:3] / homog[3]
     x_j = motion[:3, :3] @ x_i + motion[:3, 3:]
@@ -246,8 +273,10 @@ class MonoScale:
 def _load_depth(frame) -> np.ndarray:
     depth = read_image(frame.depth)
     if depth.ndim != 2 or depth.dtype != np.uint16:
-        raise ImageError(f"depth image {frame.depth} must be one-channel 16-bit (TUM format: 5000 = 1 m), got "
-                         f"{depth.dtype} of shape {depth.shape}")
+        raise ImageError(
+            f"depth image {frame.depth} must be one-channel 16-bit (TUM format: 5000 = 1 m), got "
+            f"{depth.dtype} of shape {depth.shape}"
+        )
     return depth
 
 
@@ -258,8 +287,10 @@ def resolve_mode(sequence: Sequence, mode: str) -> str:
         return "rgbd" if can_rgbd else "mono"
     if mode == "rgbd" and not can_rgbd:
         missing = sum(f.depth is None for f in sequence.frames)
-        raise ConfigError(f"RGB-D odometry needs depth for every frame; {missing} of {len(sequence.frames)} "
-                          f"frames of {sequence.root} have none; use --mode mono")
+        raise ConfigError(
+            f"RGB-D odometry needs depth for every frame; {missing} of {len(sequence.frames)} "
+            f"frames of {sequence.root} have none; use --mode mono"
+        )
     return mode
 
 
@@ -272,8 +303,13 @@ def start_pose(sequence: Sequence) -> Tuple[np.ndarray, str]:
     return pose.copy(), "ground truth of the first frame"
 
 
-def run_odometry(sequence: Sequence, sp, config: OdometryConfig = OdometryConfig(),
-                 size: Optional[Tuple[int, int]] = None, progress: bool = True) -> OdometryResult:
+def run_odometry(
+    sequence: Sequence,
+    sp,
+    config: OdometryConfig = OdometryConfig(),
+    size: Optional[Tuple[int, int]] = None,
+    progress: bool = True,
+) -> OdometryResult:
     """Frame-to-frame odometry over ``sequence`` with the SuperPoint pipeline ``sp``.
 
     ``size`` brings every frame to a fixed network input size (see ``detect_in_source``)."""
@@ -306,8 +342,15 @@ def run_odometry(sequence: Sequence, sp, config: OdometryConfig = OdometryConfig
     return OdometryResult(trajectory, steps, mode, start)
 
 
-def _step(previous, current, camera: Camera, mode: str, config: OdometryConfig,
-          last_motion: Optional[np.ndarray], mono_scale: MonoScale) -> Tuple[Step, np.ndarray]:
+def _step(
+    previous,
+    current,
+    camera: Camera,
+    mode: str,
+    config: OdometryConfig,
+    last_motion: Optional[np.ndarray],
+    mono_scale: MonoScale,
+) -> Tuple[Step, np.ndarray]:
     """Estimate T_j_i for one pair; on failure report it and fall back to the last motion."""
     frame_i, feat_i, depth_i = previous
     frame_j, feat_j, _ = current
@@ -320,8 +363,9 @@ def _step(previous, current, camera: Camera, mode: str, config: OdometryConfig,
             z = depth_at(depth_i, pts_i, camera.depth_scale)
             valid = np.isfinite(z)
             points = int(valid.sum())
-            motion, inliers = pnp_motion(backproject(pts_i[valid], z[valid], camera),
-                                         normalised(pts_j[valid], camera), camera, config)
+            motion, inliers = pnp_motion(
+                backproject(pts_i[valid], z[valid], camera), normalised(pts_j[valid], camera), camera, config
+            )
         else:
             n_i, n_j = normalised(pts_i, camera), normalised(pts_j, camera)
             motion, inliers, mask = essential_motion(n_i, n_j, camera, config)
@@ -336,20 +380,39 @@ def _step(previous, current, camera: Camera, mode: str, config: OdometryConfig,
             motion, fallback = last_motion, "last motion"
         else:
             motion, fallback = np.eye(4), "identity (no motion estimated yet)"
-    step = Step(frame_i.id, frame_j.id, len(feat_j), len(matches), points, inliers, ok, reason, fallback,
-                motion.tolist(), scale_note)
+    step = Step(
+        frame_i.id,
+        frame_j.id,
+        len(feat_j),
+        len(matches),
+        points,
+        inliers,
+        ok,
+        reason,
+        fallback,
+        motion.tolist(),
+        scale_note,
+    )
     return step, motion
 
 
 def _groundtruth_span(groundtruth: Trajectory, estimate: Trajectory, margin: float = 0.05) -> Trajectory:
     """The ground truth over the estimate's time span (for plots)."""
-    keep = ((groundtruth.timestamps >= estimate.timestamps[0] - margin)
-            & (groundtruth.timestamps <= estimate.timestamps[-1] + margin))
+    keep = (groundtruth.timestamps >= estimate.timestamps[0] - margin) & (
+        groundtruth.timestamps <= estimate.timestamps[-1] + margin
+    )
     return Trajectory(groundtruth.timestamps[keep], groundtruth.poses[keep])
 
 
-def evaluate_odometry(sequence: Sequence, sp, out_dir, config: OdometryConfig = OdometryConfig(),
-                      size: Optional[Tuple[int, int]] = None, progress: bool = True, label: str = "") -> Dict:
+def evaluate_odometry(
+    sequence: Sequence,
+    sp,
+    out_dir,
+    config: OdometryConfig = OdometryConfig(),
+    size: Optional[Tuple[int, int]] = None,
+    progress: bool = True,
+    label: str = "",
+) -> Dict:
     """Run the odometry and write ``trajectory.txt`` (TUM format), ``metrics.json`` and, with ground truth,
     ``trajectory.png`` and ``rpy.png`` to ``out_dir``; returns the metrics dict.
 
@@ -358,16 +421,26 @@ def evaluate_odometry(sequence: Sequence, sp, out_dir, config: OdometryConfig = 
     out = Path(out_dir)
     result = run_odometry(sequence, sp, config, size, progress)
     files = {"trajectory": str(write_tum_trajectory(out / "trajectory.txt", result.trajectory))}
-    report = {"sequence": str(sequence.root), "layout": sequence.layout, "camera": sequence.camera.name,
-              "label": label, "backend": getattr(sp.backend, "name", type(sp.backend).__name__),
-              "softmax": sp.config.softmax, "network_size": list(size) if size else "native (cropped to x8)",
-              "frame_ids": [f.id for f in sequence.frames], "notes": list(sequence.notes), **result.summary()}
+    report = {
+        "sequence": str(sequence.root),
+        "layout": sequence.layout,
+        "camera": sequence.camera.name,
+        "label": label,
+        "backend": getattr(sp.backend, "name", type(sp.backend).__name__),
+        "softmax": sp.config.softmax,
+        "network_size": list(size) if size else "native (cropped to x8)",
+        "frame_ids": [f.id for f in sequence.frames],
+        "notes": list(sequence.notes),
+        **result.summary(),
+    }
     report["primary"] = "sim3" if result.mode == "mono" else "none"
     if result.mode == "mono":
-        report["notes"].append("monocular: translations are up to scale, read APE/RPE translation after sim3; "
-                               "orientation errors are best read without alignment (the chain starts at the "
-                               "ground truth), since the aligning rotation comes from positions alone and is "
-                               "ill-conditioned on a short, nearly straight path")
+        report["notes"].append(
+            "monocular: translations are up to scale, read APE/RPE translation after sim3; "
+            "orientation errors are best read without alignment (the chain starts at the "
+            "ground truth), since the aligning rotation comes from positions alone and is "
+            "ill-conditioned on a short, nearly straight path"
+        )
     if sequence.groundtruth is not None:
         rate = frame_rate_of(result.trajectory) if sequence.timed else None
         report["metrics"] = evaluate_trajectory(sequence.groundtruth, result.trajectory, frame_rate=rate)
@@ -380,10 +453,14 @@ def evaluate_odometry(sequence: Sequence, sp, out_dir, config: OdometryConfig = 
             report["notes"].append(f"no plots: {exc}")
         else:
             name = f"{sequence.name} {label}".strip()
-            files["trajectory_plot"] = str(plot_trajectory(positioned, reference, out / "trajectory.png",
-                                                           f"{name} ({result.mode}, alignment {shown})"))
-            files["rpy_plot"] = str(plot_rpy(oriented, reference, out / "rpy.png",
-                                             f"{name} ({result.mode}, no alignment)"))
+            files["trajectory_plot"] = str(
+                plot_trajectory(
+                    positioned, reference, out / "trajectory.png", f"{name} ({result.mode}, alignment {shown})"
+                )
+            )
+            files["rpy_plot"] = str(
+                plot_rpy(oriented, reference, out / "rpy.png", f"{name} ({result.mode}, no alignment)")
+            )
     else:
         report["metrics"] = None
         report["notes"].append("no ground truth: trajectory only, no metrics and no plots")
@@ -395,26 +472,39 @@ def evaluate_odometry(sequence: Sequence, sp, out_dir, config: OdometryConfig = 
 
 def format_report(report: Dict) -> str:
     """A short human-readable table of an ``evaluate_odometry`` report."""
-    lines = [f"{report['sequence']} ({report['layout']}, camera {report['camera']}, {report['mode']}, "
-             f"{report['backend']} softmax {report['softmax']}): {report['frames']} frames, "
-             f"{report['failed_steps']} failed step(s) of {len(report['steps'])}"]
+    lines = [
+        f"{report['sequence']} ({report['layout']}, camera {report['camera']}, {report['mode']}, "
+        f"{report['backend']} softmax {report['softmax']}): {report['frames']} frames, "
+        f"{report['failed_steps']} failed step(s) of {len(report['steps'])}"
+    ]
     for step in report["steps"]:
         if not step["ok"]:
-            lines.append(f"  step {step['previous']} -> {step['frame']} failed: {step['reason']}; used {step['fallback']}")
+            lines.append(
+                f"  step {step['previous']} -> {step['frame']} failed: {step['reason']}; used {step['fallback']}"
+            )
     metrics = report.get("metrics")
     if metrics:
-        lines.append(f"{'alignment':<10} {'APE t [m]':>10} {'APE R [deg]':>11} {'RPE t [m]':>10} {'RPE R [deg]':>11} "
-                     f"{'RPE t [m/s]':>11} {'RPE R [deg/s]':>13}  (RMSE; RPE per frame pair and per second)")
+        lines.append(
+            f"{'alignment':<10} {'APE t [m]':>10} {'APE R [deg]':>11} {'RPE t [m]':>10} {'RPE R [deg]':>11} "
+            f"{'RPE t [m/s]':>11} {'RPE R [deg/s]':>13}  (RMSE; RPE per frame pair and per second)"
+        )
         for name, m in metrics.items():
             if "skipped" in m:
                 lines.append(f"{name:<10} skipped: {m['skipped']}")
                 continue
-            cells = [m["ape_translation_m"], m["ape_rotation_deg"], m["rpe_translation_m"], m["rpe_rotation_deg"],
-                     m["rpe_translation_m_per_s"], m["rpe_rotation_deg_per_s"]]
+            cells = [
+                m["ape_translation_m"],
+                m["ape_rotation_deg"],
+                m["rpe_translation_m"],
+                m["rpe_rotation_deg"],
+                m["rpe_translation_m_per_s"],
+                m["rpe_rotation_deg_per_s"],
+            ]
             text = ["-" if v is None else f"{v:.4f}" for v in cells]
             mark = "  <- primary" if name == report["primary"] else ""
-            lines.append(f"{name:<10} {text[0]:>10} {text[1]:>11} {text[2]:>10} {text[3]:>11} {text[4]:>11} "
-                         f"{text[5]:>13}{mark}")
+            lines.append(
+                f"{name:<10} {text[0]:>10} {text[1]:>11} {text[2]:>10} {text[3]:>11} {text[4]:>11} {text[5]:>13}{mark}"
+            )
     for note in report["notes"]:
         lines.append(f"note: {note}")
     lines.append("wrote " + ", ".join(report["files"].values()))

@@ -15,13 +15,14 @@ is its 95th percentile over the resamples: the loss is below it with 95 % confid
 
 Rows are those of ``eval hpatches`` and ``fidelity`` (``{"pair": "SEQ/1-k", config: {metric: value}}``).
 """
+
 import math
 from dataclasses import asdict, dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..runtime.errors import ConfigError
+from ..core.errors import ConfigError
 
 RESAMPLES = 2000
 # name -> (per-pair value, per-pair weight or None for 1, higher is better)
@@ -102,7 +103,7 @@ def _totals(rows: Sequence[dict], config: str, metric: str, groups: Dict[str, in
 
 
 def verdict(low: float, high: float, bar: float) -> str:
-    """"within" (the whole interval of the loss below the bar), "outside" (all above), else "undecided"."""
+    """ "within" (the whole interval of the loss below the bar), "outside" (all above), else "undecided"."""
     if high < bar:
         return "within"
     if low > bar:
@@ -110,16 +111,24 @@ def verdict(low: float, high: float, bar: float) -> str:
     return "undecided"
 
 
-def compare(rows: Sequence[dict], a: str, b: str, metrics: Sequence[str] = ("prec@3", "H@3"),
-            bars: Optional[Dict[str, float]] = None, resamples: int = RESAMPLES, seed: int = 0) -> List[PairedDifference]:
+def compare(
+    rows: Sequence[dict],
+    a: str,
+    b: str,
+    metrics: Sequence[str] = ("prec@3", "H@3"),
+    bars: Optional[Dict[str, float]] = None,
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+) -> List[PairedDifference]:
     """``b`` against ``a`` on ``metrics`` over the same ``rows`` (see the module docstring)."""
     if not rows:
         raise ConfigError("no pairs to compare")
     missing = [c for c in (a, b) if c not in rows[0]]
     if missing:
         configs = [k for k, v in rows[0].items() if isinstance(v, dict)]
-        raise ConfigError(f"no configuration {', '.join(map(repr, missing))} in these rows; they hold "
-                          f"{', '.join(configs)}")
+        raise ConfigError(
+            f"no configuration {', '.join(map(repr, missing))} in these rows; they hold {', '.join(configs)}"
+        )
     bars = bars or {}
     names = sorted({sequence_of(r["pair"]) for r in rows})
     groups = {name: i for i, name in enumerate(names)}
@@ -138,14 +147,28 @@ def compare(rows: Sequence[dict], a: str, b: str, metrics: Sequence[str] = ("pre
             value_a, value_b = num_a.sum() / den_a.sum(), num_b.sum() / den_b.sum()
             diffs = (counts @ num_b) / (counts @ den_b) - (counts @ num_a) / (counts @ den_a)
         diffs = diffs[np.isfinite(diffs)]
-        low, high = (np.percentile(diffs, [2.5, 97.5]) if len(diffs) else (math.nan, math.nan))
+        low, high = np.percentile(diffs, [2.5, 97.5]) if len(diffs) else (math.nan, math.nan)
         losses = -diffs if higher else diffs
         bound = float(np.percentile(losses, 95)) if len(losses) else math.nan
         loss_low, loss_high = (-high, -low) if higher else (low, high)
         bar = bars.get(metric)
-        out.append(PairedDifference(metric, a, b, float(value_a), float(value_b), float(value_b - value_a),
-                                    float(low), float(high), bound, len(rows), len(names), bar,
-                                    None if bar is None else verdict(loss_low, loss_high, bar)))
+        out.append(
+            PairedDifference(
+                metric,
+                a,
+                b,
+                float(value_a),
+                float(value_b),
+                float(value_b - value_a),
+                float(low),
+                float(high),
+                bound,
+                len(rows),
+                len(names),
+                bar,
+                None if bar is None else verdict(loss_low, loss_high, bar),
+            )
+        )
     return out
 
 
@@ -153,9 +176,11 @@ def format_differences(diffs: Sequence[PairedDifference]) -> List[str]:
     """One line per metric: the two values, the difference with its interval, the loss bound and the verdict."""
     lines = []
     for d in diffs:
-        line = (f"{d.b} vs {d.a}: {d.metric:<13} {d.value_b:.3f} vs {d.value_a:.3f}, difference {d.difference:+.3f} "
-                f"[{d.low:+.3f}, {d.high:+.3f}] (95 %, {d.sequences} sequences, {d.pairs} pairs); loss at most "
-                f"{d.loss_bound:.3f} (one-sided 95 %)")
+        line = (
+            f"{d.b} vs {d.a}: {d.metric:<13} {d.value_b:.3f} vs {d.value_a:.3f}, difference {d.difference:+.3f} "
+            f"[{d.low:+.3f}, {d.high:+.3f}] (95 %, {d.sequences} sequences, {d.pairs} pairs); loss at most "
+            f"{d.loss_bound:.3f} (one-sided 95 %)"
+        )
         if d.verdict is not None:
             line += f"; bar {d.bar:g}: {d.verdict}"
         lines.append(line)

@@ -23,6 +23,7 @@ Everything is drawn from ``numpy.random.default_rng([seed, index of the photogra
 same inputs and seed give the same bytes, and adding a photograph changes no other sequence. ``pairs.json``
 records the inputs, the ranges and every drawn value.
 """
+
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,8 +33,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..runtime.errors import ConfigError, ImageError
-from ..runtime.io import PathLike, read_image, write_image_atomic, write_json_atomic, write_text_atomic
+from ..core.errors import ConfigError, ImageError
+from ..core.io import PathLike, read_image, write_image_atomic, write_json_atomic, write_text_atomic
 
 KINDS = ("viewpoint", "illumination")
 REFERENCE_PATCH = 0.8  # side of the reference view's patch, relative to the largest HxW window of the photograph
@@ -71,9 +72,19 @@ class PairSet:
 
 def ranges() -> Dict[str, object]:
     """The sampling ranges, as pairs.json records them."""
-    return {"reference_patch": REFERENCE_PATCH, "scale": SCALE, "rotation_deg": ROTATION_DEG,
-            "perspective": PERSPECTIVE, "min_overlap": MIN_OVERLAP, "contrast": CONTRAST, "brightness": BRIGHTNESS,
-            "gamma": GAMMA, "blur_sigma": BLUR_SIGMA, "noise_sigma": NOISE_SIGMA, "jpeg_quality": JPEG_QUALITY}
+    return {
+        "reference_patch": REFERENCE_PATCH,
+        "scale": SCALE,
+        "rotation_deg": ROTATION_DEG,
+        "perspective": PERSPECTIVE,
+        "min_overlap": MIN_OVERLAP,
+        "contrast": CONTRAST,
+        "brightness": BRIGHTNESS,
+        "gamma": GAMMA,
+        "blur_sigma": BLUR_SIGMA,
+        "noise_sigma": NOISE_SIGMA,
+        "jpeg_quality": JPEG_QUALITY,
+    }
 
 
 def list_images(inputs: Sequence[PathLike]) -> List[Path]:
@@ -107,15 +118,23 @@ def _frame_corners(size: Tuple[int, int]) -> np.ndarray:
 def _to_frame(quad: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
     """The homography mapping the patch ``quad`` (photograph pixels, corners TL TR BR BL) onto the frame."""
     return cv2.getPerspectiveTransform(quad.astype(np.float32), _frame_corners(size).astype(np.float32)).astype(
-        np.float64)
+        np.float64
+    )
 
 
 def _reference_quad(window) -> np.ndarray:
     x0, y0, w, h = window
     cx, cy = x0 + w / 2.0, y0 + h / 2.0
     hw, hh = REFERENCE_PATCH * w / 2.0, REFERENCE_PATCH * h / 2.0
-    return np.array([[cx - hw - 0.5, cy - hh - 0.5], [cx + hw - 0.5, cy - hh - 0.5], [cx + hw - 0.5, cy + hh - 0.5],
-                     [cx - hw - 0.5, cy + hh - 0.5]], np.float64)
+    return np.array(
+        [
+            [cx - hw - 0.5, cy - hh - 0.5],
+            [cx + hw - 0.5, cy - hh - 0.5],
+            [cx + hw - 0.5, cy + hh - 0.5],
+            [cx - hw - 0.5, cy + hh - 0.5],
+        ],
+        np.float64,
+    )
 
 
 def _convex(quad: np.ndarray) -> bool:
@@ -127,7 +146,7 @@ def _convex(quad: np.ndarray) -> bool:
 def overlap(h_1k: np.ndarray, size: Tuple[int, int], step: int = 8) -> float:
     """The fraction of view 1 (a grid of points) that H_1_k maps inside view k."""
     height, width = size
-    ys, xs = np.mgrid[step / 2:height:step, step / 2:width:step]
+    ys, xs = np.mgrid[step / 2 : height : step, step / 2 : width : step]
     pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0)
     warped = h_1k @ pts
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -136,8 +155,9 @@ def overlap(h_1k: np.ndarray, size: Tuple[int, int], step: int = 8) -> float:
     return float(inside.mean())
 
 
-def sample_view(rng: np.random.Generator, photo_size: Tuple[int, int], size: Tuple[int, int],
-                reference: np.ndarray) -> Tuple[np.ndarray, Dict[str, float]]:
+def sample_view(
+    rng: np.random.Generator, photo_size: Tuple[int, int], size: Tuple[int, int], reference: np.ndarray
+) -> Tuple[np.ndarray, Dict[str, float]]:
     """(the patch quad in photograph pixels, what was drawn) for one viewpoint view; see the module docstring."""
     height, width = photo_size
     window = _window(height, width, size)
@@ -163,10 +183,18 @@ def sample_view(rng: np.random.Generator, photo_size: Tuple[int, int], size: Tup
         seen = overlap(h_1k, size)
         if seen < MIN_OVERLAP:
             continue
-        return quad, {"scale": scale, "rotation_deg": angle, "overlap": seen, "attempts": attempt,
-                      "centre_x": float(centre[0] - x0 - w / 2.0), "centre_y": float(centre[1] - y0 - h / 2.0)}
-    raise ImageError(f"no viewpoint view of a {width}x{height} photograph met the constraints in {MAX_TRIES} "
-                     f"draws; it is too small or narrow for {size[1]}x{size[0]} views")
+        return quad, {
+            "scale": scale,
+            "rotation_deg": angle,
+            "overlap": seen,
+            "attempts": attempt,
+            "centre_x": float(centre[0] - x0 - w / 2.0),
+            "centre_y": float(centre[1] - y0 - h / 2.0),
+        }
+    raise ImageError(
+        f"no viewpoint view of a {width}x{height} photograph met the constraints in {MAX_TRIES} "
+        f"draws; it is too small or narrow for {size[1]}x{size[0]} views"
+    )
 
 
 def photometric(rng: np.random.Generator, image: np.ndarray) -> Tuple[np.ndarray, Dict[str, float]]:
@@ -186,8 +214,14 @@ def photometric(rng: np.random.Generator, image: np.ndarray) -> Tuple[np.ndarray
     if quality:
         ok, data = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, quality])
         out = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
-    return out, {"contrast": contrast, "brightness": brightness, "gamma": gamma, "blur_sigma": blur,
-                 "noise_sigma": noise, "jpeg_quality": quality}
+    return out, {
+        "contrast": contrast,
+        "brightness": brightness,
+        "gamma": gamma,
+        "blur_sigma": blur,
+        "noise_sigma": noise,
+        "jpeg_quality": quality,
+    }
 
 
 def _grey(path: Path) -> np.ndarray:
@@ -200,8 +234,9 @@ def _grey(path: Path) -> np.ndarray:
 
 
 def _warp(photo: np.ndarray, quad: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
-    return cv2.warpPerspective(photo, _to_frame(quad, size), (size[1], size[0]), flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)
+    return cv2.warpPerspective(
+        photo, _to_frame(quad, size), (size[1], size[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
 
 
 def _write_h(path: Path, h: np.ndarray) -> None:
@@ -217,9 +252,15 @@ def _sequence_name(kind: str, path: Path, taken: set) -> str:
     return name
 
 
-def make_pairs(inputs: Sequence[PathLike], out: PathLike, per_image: int = 5, seed: int = 0,
-               size: Tuple[int, int] = (480, 640), kinds: Sequence[str] = ("viewpoint",),
-               progress: bool = True) -> PairSet:
+def make_pairs(
+    inputs: Sequence[PathLike],
+    out: PathLike,
+    per_image: int = 5,
+    seed: int = 0,
+    size: Tuple[int, int] = (480, 640),
+    kinds: Sequence[str] = ("viewpoint",),
+    progress: bool = True,
+) -> PairSet:
     """Write the pair set (see the module docstring) into ``out``; returns what was written."""
     if per_image < 1:
         raise ConfigError(f"--per-image must be at least 1, got {per_image}")
@@ -259,14 +300,18 @@ def make_pairs(inputs: Sequence[PathLike], out: PathLike, per_image: int = 5, se
 
 
 def format_pair_set(result: PairSet) -> str:
-    lines = [f"wrote {result.pairs} pairs in {len(result.sequences)} sequences to {result.out} "
-             f"({result.size[0]}x{result.size[1]}, {' and '.join(result.kinds)}, seed {result.seed}, "
-             f"{len(result.sources)} photographs)"]
+    lines = [
+        f"wrote {result.pairs} pairs in {len(result.sequences)} sequences to {result.out} "
+        f"({result.size[0]}x{result.size[1]}, {' and '.join(result.kinds)}, seed {result.seed}, "
+        f"{len(result.sources)} photographs)"
+    ]
     view = [v for name, views in result.sequences.items() if name.startswith("v_") for v in views]
     if view:
-        lines.append(f"viewpoint: scale {min(v['scale'] for v in view):.2f}-{max(v['scale'] for v in view):.2f}, "
-                     f"rotation {min(v['rotation_deg'] for v in view):+.1f} to "
-                     f"{max(v['rotation_deg'] for v in view):+.1f} deg, overlap "
-                     f"{min(v['overlap'] for v in view):.2f}-{max(v['overlap'] for v in view):.2f}")
+        lines.append(
+            f"viewpoint: scale {min(v['scale'] for v in view):.2f}-{max(v['scale'] for v in view):.2f}, "
+            f"rotation {min(v['rotation_deg'] for v in view):+.1f} to "
+            f"{max(v['rotation_deg'] for v in view):+.1f} deg, overlap "
+            f"{min(v['overlap'] for v in view):.2f}-{max(v['overlap'] for v in view):.2f}"
+        )
     lines.append(f"evaluate with: superpoint-dpu eval hpatches {result.out}")
     return "\n".join(lines)

@@ -2,14 +2,15 @@
 
 matplotlib (extra ``eval``) is imported inside the functions.
 """
+
 import io
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from ..runtime.errors import require
-from ..runtime.io import PathLike, write_bytes_atomic
+from ..core.errors import require
+from ..core.io import PathLike, write_bytes_atomic
 from .sequences import Trajectory
 
 

@@ -5,15 +5,17 @@ Every loader returns a ``Sequence``: frames (image, optional depth, timestamp), 
 intrinsics, OpenCV distortion k1 k2 p1 p2 k3, depth scale) and, where published, the ground truth as a
 ``Trajectory`` of camera-to-world poses. Numpy and OpenCV only (this runs on the board too).
 """
+
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence as SequenceType, Tuple
+from typing import Dict, List, Optional, Tuple
+from typing import Sequence as SequenceType
 
 import numpy as np
 
-from ..runtime.errors import ConfigError, SuperPointDpuError
-from ..runtime.io import PathLike, write_text_atomic
+from ..core.errors import ConfigError, SuperPointDpuError
+from ..core.io import PathLike, write_text_atomic
 
 TUM_DEPTH_SCALE = 5000.0
 ASSOCIATION_MAX_DIFF = 0.02  # seconds, as TUM's associate.py
@@ -78,8 +80,10 @@ class Trajectory:
         self.timestamps = np.asarray(self.timestamps, np.float64).reshape(-1)
         self.poses = np.asarray(self.poses, np.float64).reshape(-1, 4, 4)
         if len(self.timestamps) != len(self.poses):
-            raise SequenceError(f"a trajectory needs one timestamp per pose, got {len(self.timestamps)} "
-                                f"timestamps and {len(self.poses)} poses")
+            raise SequenceError(
+                f"a trajectory needs one timestamp per pose, got {len(self.timestamps)} "
+                f"timestamps and {len(self.poses)} poses"
+            )
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -130,8 +134,10 @@ class Sequence:
         by_id = {f.id: f for f in self.frames}
         missing = [i for i in ids if i not in by_id]
         if missing:
-            raise ConfigError(f"frames {missing} are not in {self.root}; its frame ids are "
-                              f"{[f.id for f in self.frames][:10]}{' ...' if len(self.frames) > 10 else ''}")
+            raise ConfigError(
+                f"frames {missing} are not in {self.root}; its frame ids are "
+                f"{[f.id for f in self.frames][:10]}{' ...' if len(self.frames) > 10 else ''}"
+            )
         return replace(self, frames=[by_id[i] for i in ids])
 
 
@@ -142,11 +148,14 @@ def quaternion_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     if np.any(norm < 1e-9):
         raise SequenceError("a quaternion of zero length cannot be a rotation")
     x, y, z, w = (q / norm).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
-    ], axis=1)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+        ],
+        axis=1,
+    )
 
 
 def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
@@ -201,8 +210,9 @@ def _floats(path: Path, columns: int) -> np.ndarray:
         raise SequenceError(f"{path} holds a non-numeric value ({exc}); expected {columns} numbers a line") from exc
     bad = [n for n, parts in rows if len(parts) < columns]
     if bad or not len(values):
-        raise SequenceError(f"{path} must hold {columns} numbers a line; line(s) {bad[:5] or 'none'} do not "
-                            f"({len(values)} good lines)")
+        raise SequenceError(
+            f"{path} must hold {columns} numbers a line; line(s) {bad[:5] or 'none'} do not ({len(values)} good lines)"
+        )
     return values
 
 
@@ -240,8 +250,9 @@ def read_tum_list(path: Path) -> List[Tuple[float, str, str]]:
     return sorted(out)
 
 
-def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = ASSOCIATION_MAX_DIFF
-              ) -> List[Tuple[int, int]]:
+def associate(
+    stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = ASSOCIATION_MAX_DIFF
+) -> List[Tuple[int, int]]:
     """Index pairs (i, j) matching times a[i] and b[j]: closest pairs first, each index used once,
     |a[i] - b[j]| <= max_diff (the rule of TUM's associate.py); sorted by i."""
     a = np.asarray(stamps_a, np.float64)
@@ -277,15 +288,16 @@ def detect_tum_camera(root: Path) -> Optional[Camera]:
     return None
 
 
-def load_tum(root: PathLike, camera: Optional[Camera] = None,
-             max_diff: float = ASSOCIATION_MAX_DIFF) -> Sequence:
+def load_tum(root: PathLike, camera: Optional[Camera] = None, max_diff: float = ASSOCIATION_MAX_DIFF) -> Sequence:
     """A TUM RGB-D folder: ``rgb.txt``, optional ``depth.txt`` (associated by timestamp) and
     ``groundtruth.txt``. Frames without a depth match within ``max_diff`` keep depth None."""
     root = Path(root)
     camera = camera or detect_tum_camera(root)
     if camera is None:
-        raise SequenceError(f"cannot tell the camera of {root} (no freiburg1/2/3 in its name or ground truth); "
-                            f"pass --camera with one of {sorted(CAMERAS)}")
+        raise SequenceError(
+            f"cannot tell the camera of {root} (no freiburg1/2/3 in its name or ground truth); "
+            f"pass --camera with one of {sorted(CAMERAS)}"
+        )
     rgb = read_tum_list(root / "rgb.txt")
     depth = read_tum_list(root / "depth.txt") if (root / "depth.txt").is_file() else []
     pairs = dict(associate([r[0] for r in rgb], [d[0] for d in depth], max_diff))
@@ -318,18 +330,23 @@ def load_numbered_rgbd(root: PathLike, camera: Optional[Camera] = None) -> Seque
         raise SequenceError(f"{root / 'rgb'} holds no numbered .png frames (1.png, 2.png, ...)")
     camera = camera or detect_tum_camera(root) or detect_tum_camera(root.parent)
     if camera is None:
-        raise SequenceError(f"cannot tell the camera of {root} from its name; pass --camera with one of "
-                            f"{sorted(CAMERAS)}")
+        raise SequenceError(
+            f"cannot tell the camera of {root} from its name; pass --camera with one of {sorted(CAMERAS)}"
+        )
     numbers = [int(p.stem) for p in images]
-    frames = [Frame(p.stem, float(n), p, root / "depth" / p.name if (root / "depth" / p.name).is_file() else None)
-              for p, n in zip(images, numbers)]
+    frames = [
+        Frame(p.stem, float(n), p, root / "depth" / p.name if (root / "depth" / p.name).is_file() else None)
+        for p, n in zip(images, numbers)
+    ]
     notes = ["no timestamps in this layout: frame k has time k s (RPE per second is meaningless)"]
     gt = None
     if (root / "pose.txt").is_file():
         values = _floats(root / "pose.txt", 7)
         if max(numbers) > len(values) or min(numbers) < 1:
-            raise SequenceError(f"{root / 'pose.txt'} has {len(values)} poses but the frames are numbered "
-                                f"{min(numbers)}..{max(numbers)} (line k is the pose of frame k)")
+            raise SequenceError(
+                f"{root / 'pose.txt'} has {len(values)} poses but the frames are numbered "
+                f"{min(numbers)}..{max(numbers)} (line k is the pose of frame k)"
+            )
         gt = Trajectory(np.array(numbers, np.float64), poses_from_tum_rows(values[np.array(numbers) - 1]))
     else:
         notes.append("no pose.txt: no ground truth")
@@ -358,10 +375,14 @@ def load_kitti(root: PathLike, camera: Optional[Camera] = None, frame_rate: floa
         elif re.match(r"0[0-2](?![0-9])", root.name):
             camera = CAMERAS["kitti-00-02"]
         else:
-            raise SequenceError(f"{root} has no calib.txt and its name does not say sequence 00-02; "
-                                f"pass --camera or add calib.txt")
-    times = (_floats(root / "times.txt", 1)[:, 0] if (root / "times.txt").is_file()
-             else np.array([int(p.stem) / frame_rate for p in images]))
+            raise SequenceError(
+                f"{root} has no calib.txt and its name does not say sequence 00-02; pass --camera or add calib.txt"
+            )
+    times = (
+        _floats(root / "times.txt", 1)[:, 0]
+        if (root / "times.txt").is_file()
+        else np.array([int(p.stem) / frame_rate for p in images])
+    )
     if len(times) != len(images):
         raise SequenceError(f"{root / 'times.txt'} has {len(times)} lines for {len(images)} frames")
     frames = [Frame(p.stem, float(t), p) for p, t in zip(images, times)]
@@ -390,5 +411,7 @@ def load_sequence(root: PathLike, camera: Optional[str] = None) -> Sequence:
         return load_numbered_rgbd(root, cam)
     if (root / "image_0").is_dir():
         return load_kitti(root, cam)
-    raise SequenceError(f"{root} is not a sequence folder: expected rgb.txt (TUM RGB-D), rgb/ with depth/ and "
-                        f"pose.txt (ICL-NUIM snippet) or image_0/ (KITTI odometry)")
+    raise SequenceError(
+        f"{root} is not a sequence folder: expected rgb.txt (TUM RGB-D), rgb/ with depth/ and "
+        f"pose.txt (ICL-NUIM snippet) or image_0/ (KITTI odometry)"
+    )

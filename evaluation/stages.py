@@ -17,17 +17,19 @@ won), or kept by NMS but cut by the top-k or the border. The lost points are als
 score: points near the threshold flip first when the logits move. Optionally, a per-tensor table gives
 the keypoints kept with only that tensor quantised (quantize/sensitivity.py builds the variants).
 """
+
 from dataclasses import asdict, dataclass, field
 from typing import Dict, List, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from ..core.contract import CELL, PostprocessConfig
+from ..core.fixed_point import fix2float, float2fix
 from ..quantize.sensitivity import heads_session, with_quantized
 from ..runtime.emulation import EmulationBackend
-from ..runtime.fixed_point import fix2float, float2fix
 from ..runtime.nms import nms
-from ..runtime.postprocess import CELL, PostprocessConfig, postprocess
+from ..runtime.postprocess import postprocess
 from ..runtime.preprocess import quantize_input
 from ..runtime.softmax import cell_probabilities
 
@@ -83,8 +85,13 @@ def _heatmap(semi_nhwc: np.ndarray, fix_point, threshold: float) -> np.ndarray:
     return probs.reshape(CELL, CELL, hc, wc).transpose(2, 0, 3, 1).reshape(hc * CELL, wc * CELL)
 
 
-def classify_lost(fp32_points: np.ndarray, fp32_heat: np.ndarray, int8_points: np.ndarray, int8_heat: np.ndarray,
-                  config: PostprocessConfig) -> Dict[str, np.ndarray]:
+def classify_lost(
+    fp32_points: np.ndarray,
+    fp32_heat: np.ndarray,
+    int8_points: np.ndarray,
+    int8_heat: np.ndarray,
+    config: PostprocessConfig,
+) -> Dict[str, np.ndarray]:
     """Per FP32 point: lost (no INT8 point within 1 px), its class (0 below threshold, 1 suppressed by NMS,
     2 cut by top-k or border) and its FP32 score."""
     height, width = int8_heat.shape
@@ -99,14 +106,24 @@ def classify_lost(fp32_points: np.ndarray, fp32_heat: np.ndarray, int8_points: n
     padded_surv = np.pad(survivors, 1)
     window = [(dy, dx) for dy in range(3) for dx in range(3)]
     best = np.max([padded_heat[px[:, 1] + dy, px[:, 0] + dx] for dy, dx in window], axis=0) if len(px) else np.zeros(0)
-    survived = np.any([padded_surv[px[:, 1] + dy, px[:, 0] + dx] for dy, dx in window], axis=0) if len(px) \
+    survived = (
+        np.any([padded_surv[px[:, 1] + dy, px[:, 0] + dx] for dy, dx in window], axis=0)
+        if len(px)
         else np.zeros(0, bool)
+    )
     kind = np.where(best < np.float32(config.threshold), 0, np.where(survived, 2, 1))
     return {"lost": lost, "kind": kind, "score": fp32_heat[px[:, 1], px[:, 0]] if len(px) else np.zeros(0)}
 
 
-def stage_report(fp32_path, int8_path, tensors, images: Sequence[np.ndarray], per_tensor_images: int = 0,
-                 config: PostprocessConfig = PostprocessConfig(), progress: bool = True) -> StageReport:
+def stage_report(
+    fp32_path,
+    int8_path,
+    tensors,
+    images: Sequence[np.ndarray],
+    per_tensor_images: int = 0,
+    config: PostprocessConfig = PostprocessConfig(),
+    progress: bool = True,
+) -> StageReport:
     """The stage table on preprocessed ``images`` [H, W] at the models' size; ``tensors``: the INT8 model's
     quantised tensors (quantize.ptq.check_dpu_quantization); per-tensor rows on the first
     ``per_tensor_images`` images."""
@@ -143,18 +160,35 @@ def stage_report(fp32_path, int8_path, tensors, images: Sequence[np.ndarray], pe
         for name, points in stage_points.items():
             kept.setdefault(name, []).append(kept_fraction(points32, points))
             counts.setdefault(name, []).append(len(points))
-        classes.append(classify_lost(points32, _heatmap(semi32[0].transpose(1, 2, 0), None, config.threshold),
-                                     detections.keypoints, _heatmap(raw["semi"][0], fp_semi, config.threshold),
-                                     config))
-    rows = [StageRow(name, float(np.mean(v)), float(np.percentile(v, 10)), float(np.mean(counts[name])),
-                     float(np.mean(fp32_counts))) for name, v in kept.items()]
+        classes.append(
+            classify_lost(
+                points32,
+                _heatmap(semi32[0].transpose(1, 2, 0), None, config.threshold),
+                detections.keypoints,
+                _heatmap(raw["semi"][0], fp_semi, config.threshold),
+                config,
+            )
+        )
+    rows = [
+        StageRow(
+            name,
+            float(np.mean(v)),
+            float(np.percentile(v, 10)),
+            float(np.mean(counts[name])),
+            float(np.mean(fp32_counts)),
+        )
+        for name, v in kept.items()
+    ]
     lost = np.concatenate([c["lost"] for c in classes])
     kind = np.concatenate([c["kind"] for c in classes])
     score = np.concatenate([c["score"] for c in classes])
-    summary = {"fp32_points": int(len(lost)), "lost": int(lost.sum()),
-               "below_threshold": int((lost & (kind == 0)).sum()),
-               "suppressed_by_nms": int((lost & (kind == 1)).sum()),
-               "cut_by_top_k_or_border": int((lost & (kind == 2)).sum())}
+    summary = {
+        "fp32_points": int(len(lost)),
+        "lost": int(lost.sum()),
+        "below_threshold": int((lost & (kind == 0)).sum()),
+        "suppressed_by_nms": int((lost & (kind == 1)).sum()),
+        "cut_by_top_k_or_border": int((lost & (kind == 2)).sum()),
+    }
     by_score = []
     for low, high in zip(SCORE_BINS[:-1], SCORE_BINS[1:]):
         inside = (score >= low) & (score < high) if high < 1.0 else score >= low
@@ -165,8 +199,9 @@ def stage_report(fp32_path, int8_path, tensors, images: Sequence[np.ndarray], pe
     return report
 
 
-def per_tensor_table(fp32, tensors, images: Sequence[np.ndarray], config: PostprocessConfig,
-                     progress: bool = True) -> List[Dict]:
+def per_tensor_table(
+    fp32, tensors, images: Sequence[np.ndarray], config: PostprocessConfig, progress: bool = True
+) -> List[Dict]:
     """Keypoints kept with one tensor alone on its grid; sorted from the most harmful."""
     reference = heads_session(fp32)
     points32 = [_keypoints(reference(image), config) for image in images]
@@ -178,27 +213,45 @@ def per_tensor_table(fp32, tensors, images: Sequence[np.ndarray], config: Postpr
             continue
         run = heads_session(model)
         kept = [kept_fraction(p, _keypoints(run(image), config)) for p, image in zip(points32, images)]
-        rows.append({"tensor": tensor.name, "kind": tensor.kind, "fix_point": tensor.fix_point,
-                     "keypoints_kept": float(np.mean(kept))})
+        rows.append(
+            {
+                "tensor": tensor.name,
+                "kind": tensor.kind,
+                "fix_point": tensor.fix_point,
+                "keypoints_kept": float(np.mean(kept)),
+            }
+        )
     return sorted(rows, key=lambda r: r["keypoints_kept"])
 
 
 def format_stages(report: StageReport, limit: int = 10) -> str:
-    lines = [f"where the keypoints go ({report.images} images; kept: FP32 points with a point within 1 px)",
-             f"{'stage (alone, the rest float)':<30} {'kept':>6} {'p10':>6} {'points':>7} {'FP32':>6}"]
+    lines = [
+        f"where the keypoints go ({report.images} images; kept: FP32 points with a point within 1 px)",
+        f"{'stage (alone, the rest float)':<30} {'kept':>6} {'p10':>6} {'points':>7} {'FP32':>6}",
+    ]
     for r in report.rows:
-        lines.append(f"{r.stage:<30} {r.keypoints_kept:>6.3f} {r.keypoints_kept_p10:>6.3f} {r.keypoints:>7.0f} "
-                     f"{r.fp32_keypoints:>6.0f}")
+        lines.append(
+            f"{r.stage:<30} {r.keypoints_kept:>6.3f} {r.keypoints_kept_p10:>6.3f} {r.keypoints:>7.0f} "
+            f"{r.fp32_keypoints:>6.0f}"
+        )
     s = report.lost
     total = max(s["lost"], 1)
-    lines.append(f"INT8 model: {s['lost']} of {s['fp32_points']} FP32 points lost: below the threshold "
-                 f"{s['below_threshold'] / total:.0%}, suppressed by NMS {s['suppressed_by_nms'] / total:.0%}, "
-                 f"cut by top-k or border {s['cut_by_top_k_or_border'] / total:.0%}")
-    lines.append("lost by FP32 score: " + ", ".join(
-        f"[{b['low']:g}, {b['high']:g}{']' if b['high'] >= 1.0 else ')'} {b['lost']}/{b['points']}"
-        for b in report.by_score))
+    lines.append(
+        f"INT8 model: {s['lost']} of {s['fp32_points']} FP32 points lost: below the threshold "
+        f"{s['below_threshold'] / total:.0%}, suppressed by NMS {s['suppressed_by_nms'] / total:.0%}, "
+        f"cut by top-k or border {s['cut_by_top_k_or_border'] / total:.0%}"
+    )
+    lines.append(
+        "lost by FP32 score: "
+        + ", ".join(
+            f"[{b['low']:g}, {b['high']:g}{']' if b['high'] >= 1.0 else ')'} {b['lost']}/{b['points']}"
+            for b in report.by_score
+        )
+    )
     if report.per_tensor:
         lines.append("tensors that lose the most keypoints alone:")
-        lines += [f"  {r['tensor'][:44]:<44} {r['kind']:<10} fp {r['fix_point']:>3} kept {r['keypoints_kept']:.3f}"
-                  for r in report.per_tensor[:limit]]
+        lines += [
+            f"  {r['tensor'][:44]:<44} {r['kind']:<10} fp {r['fix_point']:>3} kept {r['keypoints_kept']:.3f}"
+            for r in report.per_tensor[:limit]
+        ]
     return "\n".join(lines)

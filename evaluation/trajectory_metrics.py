@@ -5,12 +5,14 @@ Trajectories are associated by timestamp (``sync.associate_trajectories``, max 0
 per frame pair (delta 1 frame) and, where the frames have real timestamps, per second (delta = the
 frame rate in frames, so the units are m/s and deg/s as in the TUM benchmark).
 """
+
 from dataclasses import asdict, dataclass
-from typing import Dict, Optional, Sequence as SequenceType, Tuple
+from typing import Dict, Optional, Tuple
+from typing import Sequence as SequenceType
 
 import numpy as np
 
-from ..runtime.errors import ConfigError, SuperPointDpuError, require
+from ..core.errors import ConfigError, SuperPointDpuError, require
 from .sequences import Trajectory
 
 ALIGNMENTS = ("none", "se3", "sim3")
@@ -44,8 +46,9 @@ class TrajectoryErrors:
 def to_evo(trajectory: Trajectory, name: str = ""):
     """An ``evo.core.trajectory.PoseTrajectory3D`` of a Trajectory."""
     evo_trajectory = require("evo.core.trajectory", "eval")
-    return evo_trajectory.PoseTrajectory3D(timestamps=trajectory.timestamps.copy(),
-                                           poses_se3=[p.copy() for p in trajectory.poses], name=name)
+    return evo_trajectory.PoseTrajectory3D(
+        timestamps=trajectory.timestamps.copy(), poses_se3=[p.copy() for p in trajectory.poses], name=name
+    )
 
 
 def from_evo(trajectory) -> Trajectory:
@@ -57,11 +60,13 @@ def associated(reference: Trajectory, estimate: Trajectory, max_diff: float = AS
     sync = require("evo.core.sync", "eval")
     evo = require("evo", "eval")
     try:
-        return sync.associate_trajectories(to_evo(reference, "reference"), to_evo(estimate, "estimate"),
-                                           max_diff=max_diff)
+        return sync.associate_trajectories(
+            to_evo(reference, "reference"), to_evo(estimate, "estimate"), max_diff=max_diff
+        )
     except evo.EvoException as exc:
-        raise TrajectoryMetricsError(f"cannot associate the estimate ({len(estimate)} poses) with the ground truth "
-                                     f"within {max_diff} s: {exc}") from exc
+        raise TrajectoryMetricsError(
+            f"cannot associate the estimate ({len(estimate)} poses) with the ground truth within {max_diff} s: {exc}"
+        ) from exc
 
 
 def align(reference, estimate, alignment: str) -> float:
@@ -72,8 +77,9 @@ def align(reference, estimate, alignment: str) -> float:
         return 1.0
     needed = 3
     if estimate.num_poses < needed:
-        raise TrajectoryMetricsError(f"{alignment} alignment needs at least {needed} poses (Umeyama on positions), "
-                                     f"got {estimate.num_poses}")
+        raise TrajectoryMetricsError(
+            f"{alignment} alignment needs at least {needed} poses (Umeyama on positions), got {estimate.num_poses}"
+        )
     evo = require("evo", "eval")
     try:
         _, _, scale = estimate.align(reference, correct_scale=alignment == "sim3")
@@ -96,8 +102,9 @@ def _rmse(metric_class, data, relation, **kwargs) -> Tuple[float, int]:
     return float(metric.get_statistic(metrics.StatisticsType.rmse)), len(metric.error)
 
 
-def trajectory_errors(reference: Trajectory, estimate: Trajectory, alignment: str = "none",
-                      frame_rate: Optional[float] = None) -> TrajectoryErrors:
+def trajectory_errors(
+    reference: Trajectory, estimate: Trajectory, alignment: str = "none", frame_rate: Optional[float] = None
+) -> TrajectoryErrors:
     """APE/RPE RMSE of ``estimate`` against ``reference`` after ``alignment``.
 
     ``frame_rate`` (frames per second of the estimate) adds RPE per second when the estimate spans
@@ -132,8 +139,12 @@ def frame_rate_of(trajectory: Trajectory) -> Optional[float]:
     return 1.0 / step if step > 0 else None
 
 
-def evaluate_trajectory(reference: Trajectory, estimate: Trajectory, alignments: SequenceType[str] = ALIGNMENTS,
-                        frame_rate: Optional[float] = None) -> Dict[str, Dict]:
+def evaluate_trajectory(
+    reference: Trajectory,
+    estimate: Trajectory,
+    alignments: SequenceType[str] = ALIGNMENTS,
+    frame_rate: Optional[float] = None,
+) -> Dict[str, Dict]:
     """{alignment: TrajectoryErrors as a dict, or {"skipped": reason}} for each alignment."""
     out = {}
     for alignment in alignments:

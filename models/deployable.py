@@ -19,13 +19,14 @@ heads ending in plain convs (raw ``semi`` and ``desc``). It is reached by exact 
 
 Runs on Python 3.7 / PyTorch 1.10 (the Vitis AI 2.5 docker quantises this module).
 """
+
 from collections import OrderedDict
 from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import nn
 
-from ..runtime.errors import ModelError
+from ..core.errors import ModelError
 from .superpoint import MagicLeapSuperPoint, OpenSuperPoint
 
 BACKBONE = ("conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b")
@@ -127,14 +128,16 @@ def _from_open(net: OpenSuperPoint):
                 bad = [int(i) for i in torch.nonzero(a <= 0).flatten()[:5]]
                 raise ModelError(
                     "{}: BatchNorm after ReLU has non-positive scale in channels {}; equalisation needs "
-                    "a > 0 (positive factors commute with ReLU and max-pool)".format(name, bad))
+                    "a > 0 (positive factors commute with ReLU and max-pool)".format(name, bad)
+                )
             affines[name] = (a, b)
         convs[name] = conv
     return convs, affines
 
 
-def equalize(convs: Dict[str, nn.Conv2d], affines: Dict[str, Tuple[torch.Tensor, torch.Tensor]],
-             iterations: int = 8) -> None:
+def equalize(
+    convs: Dict[str, nn.Conv2d], affines: Dict[str, Tuple[torch.Tensor, torch.Tensor]], iterations: int = 8
+) -> None:
     """Equalisation in place (see the module docstring): per unit and channel, the ranges of the
     conv's output channel, the affine weight and the consumers' input channel become equal."""
     for _ in range(iterations):
@@ -181,8 +184,10 @@ def max_relative_difference(a: nn.Module, b: nn.Module, image: torch.Tensor) -> 
     """max |a - b| / max |a| per head on ``image`` [B, 1, H, W]."""
     with torch.no_grad():
         out_a, out_b = a(image), b(image)
-    return {name: float((x - y).abs().max() / x.abs().max().clamp_min(1e-12))
-            for name, x, y in zip(("semi", "desc"), out_a, out_b)}
+    return {
+        name: float((x - y).abs().max() / x.abs().max().clamp_min(1e-12))
+        for name, x, y in zip(("semi", "desc"), out_a, out_b)
+    }
 
 
 def describe(model: DeployableSuperPoint) -> List[Dict[str, object]]:
@@ -190,8 +195,12 @@ def describe(model: DeployableSuperPoint) -> List[Dict[str, object]]:
     rows = []
     for name, conv in model.convs.items():
         w = conv.weight.detach()
-        row = {"conv": name, "shape": list(w.shape), "weight_absmax": float(w.abs().max()),
-               "affine": name in model.adds}
+        row = {
+            "conv": name,
+            "shape": list(w.shape),
+            "weight_absmax": float(w.abs().max()),
+            "affine": name in model.adds,
+        }
         if name in model.adds:
             row["affine_scale_absmax"] = float(model.adds[name].weight.detach().abs().max())
             row["affine_shift_absmax"] = float(model.adds[name].bias.detach().abs().max())

@@ -4,6 +4,7 @@ The ONNX model keeps PyTorch's NCHW layout: input ``image`` [1, 1, H, W] float32
 outputs ``semi`` [1, 65, H/8, W/8] and ``desc`` [1, 256, H/8, W/8]. The runtime's ONNX
 backend converts to the NHWC backend contract. Metadata records the weights it came from.
 """
+
 import inspect
 import os
 import tempfile
@@ -13,8 +14,9 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from ..runtime.errors import ModelError
-from .superpoint import CELL
+from ..core.artifacts import artifact_path, cache_key, sha256_of
+from ..core.contract import CELL
+from ..core.errors import ModelError
 
 PRODUCER = "superpoint-dpu"
 OPSET = 17
@@ -24,7 +26,8 @@ def check_size(height: int, width: int) -> None:
     if height % CELL or width % CELL or height < 2 * CELL or width < 2 * CELL:
         raise ModelError(
             "the export size must be multiples of {} and at least {}x{}, got {}x{} (HxW)".format(
-                CELL, 2 * CELL, 2 * CELL, height, width)
+                CELL, 2 * CELL, 2 * CELL, height, width
+            )
         )
 
 
@@ -41,8 +44,15 @@ def probe_image(height: int, width: int, seed: int = 0) -> np.ndarray:
     return image / max(float(image.max()), 1e-6)
 
 
-def export_onnx(network, path, height: int, width: int, metadata: Optional[Dict[str, str]] = None,
-                check: bool = True, tolerance: float = 1e-3) -> Dict[str, float]:
+def export_onnx(
+    network,
+    path,
+    height: int,
+    width: int,
+    metadata: Optional[Dict[str, str]] = None,
+    check: bool = True,
+    tolerance: float = 1e-3,
+) -> Dict[str, float]:
     """Write ``network`` as ONNX to ``path`` (atomically); return the check against PyTorch.
 
     The check runs onnxruntime and PyTorch on a probe image and compares both heads
@@ -65,13 +75,25 @@ def export_onnx(network, path, height: int, width: int, metadata: Optional[Dict[
             # PyTorch >= 2.9 flags the TorchScript exporter as legacy; it is the one that also
             # exists in PyTorch 1.10 (Vitis AI 2.5) and gives the plain Conv/Relu graph we want.
             warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(network, dummy, tmp, input_names=["image"], output_names=["semi", "desc"],
-                              opset_version=OPSET, do_constant_folding=True, **kwargs)
+            torch.onnx.export(
+                network,
+                dummy,
+                tmp,
+                input_names=["image"],
+                output_names=["semi", "desc"],
+                opset_version=OPSET,
+                do_constant_folding=True,
+                **kwargs,
+            )
         import onnx
 
         model = onnx.load(tmp)
-        info = {"producer": PRODUCER, "layout": getattr(network, "layout", "unknown"),
-                "height": str(height), "width": str(width)}
+        info = {
+            "producer": PRODUCER,
+            "layout": getattr(network, "layout", "unknown"),
+            "height": str(height),
+            "width": str(width),
+        }
         info.update(metadata or {})
         del model.metadata_props[:]
         for key, value in sorted(info.items()):
@@ -102,3 +124,15 @@ def compare_with_torch(network, onnx_path, height: int, width: int) -> Dict[str,
         name: float(np.abs(g - e).max() / max(float(np.abs(e).max()), 1e-12))
         for name, g, e in zip(("semi", "desc"), got, expected)
     }
+
+
+def cached_onnx_export(weights, height: int, width: int) -> Path:
+    """An FP32 ONNX export of ``weights`` at HxW in the artifact cache (made on first use, core/artifacts.py)."""
+    from .weights import load_superpoint, resolve_weights
+
+    path, _ = resolve_weights(weights)
+    target = artifact_path("onnx", cache_key(sha256_of(path)), f"{height}x{width}.onnx")
+    if not target.is_file():
+        network, info = load_superpoint(path)
+        export_onnx(network, target, height, width, metadata={"weights_sha256": info.sha256})
+    return target

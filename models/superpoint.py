@@ -8,16 +8,16 @@ left to the runtime, so that the network compiles to one DPU subgraph with two o
 The module and attribute names are those of the published state dicts, so a checkpoint
 loads with ``load_state_dict`` unchanged. Runs on Python 3.7 / PyTorch 1.10 (Vitis AI 2.5).
 """
+
 from collections import OrderedDict
 from typing import Tuple
 
 import torch
 from torch import nn
 
+from ..core.contract import DESC_CHANNELS, SEMI_CHANNELS
+
 LAYOUTS = ("magicleap", "open")
-CELL = 8
-SEMI_CHANNELS = CELL * CELL + 1
-DESC_CHANNELS = 256
 
 
 class MagicLeapSuperPoint(nn.Module):
@@ -87,12 +87,8 @@ class OpenSuperPoint(nn.Module):
                 layers.append(nn.MaxPool2d(kernel_size=2, stride=2))
             blocks.append(nn.Sequential(*layers))
         self.backbone = nn.Sequential(*blocks)
-        self.detector = nn.Sequential(
-            VGGBlock(widths[-1], 256, 3), VGGBlock(256, SEMI_CHANNELS, 1, relu=False)
-        )
-        self.descriptor = nn.Sequential(
-            VGGBlock(widths[-1], 256, 3), VGGBlock(256, DESC_CHANNELS, 1, relu=False)
-        )
+        self.detector = nn.Sequential(VGGBlock(widths[-1], 256, 3), VGGBlock(256, SEMI_CHANNELS, 1, relu=False))
+        self.descriptor = nn.Sequential(VGGBlock(widths[-1], 256, 3), VGGBlock(256, DESC_CHANNELS, 1, relu=False))
 
     def forward(self, image: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         x = self.backbone(image)

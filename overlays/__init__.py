@@ -2,7 +2,8 @@
 
 Names are resolved lazily (PEP 562); importing this package imports only the standard library.
 """
-from ..runtime.lazy import lazy_getattr
+
+from ..core.lazy import lazy_getattr
 
 _API = {
     "BOARDS": "boards",

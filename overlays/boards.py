@@ -1,6 +1,7 @@
 """The boards superpoint-dpu supports, their prebuilt DPU overlays, and loading that overlay through pynq_dpu.
 
-Facts (docs/TOOLCHAIN.md, "Fingerprints and the fingerprint check" and "pynq_dpu 2.5"): the DPU-PYNQ 2.5 overlays are DPUCZDX8G B4096 with 1 core on KV260 and KR260
+Facts (docs/TOOLCHAIN.md, "Fingerprints and the fingerprint check" and "pynq_dpu 2.5"): the DPU-PYNQ 2.5 overlays are
+DPUCZDX8G B4096 with 1 core on KV260 and KR260
 (300 MHz, DSP clock 600 MHz), B4096 with 2 cores on ZCU102 and ZCU104, and B1600 on Ultra96; none has the optional
 softmax IP. vai_c_xir writes 0x101000016010407 for B4096 in Vitis AI 2.5 and 0x101000056010407 in 3.0/3.5. What is not
 supported yet is None or empty here, never a guess: the ZCU10x and Ultra96 clocks, Ultra96's core count, and the
@@ -17,16 +18,16 @@ dpu.bit is downloaded, so nothing is lost.
 
 Board-side module: standard library only at import; pynq_dpu is imported inside ``load_overlay``.
 """
+
 import os
 import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Tuple, Union
+from typing import Dict, List, Mapping, Optional, Tuple
 
-from ..runtime.errors import ConfigError, MissingDependencyError, require
-
-PathLike = Union[str, os.PathLike]
+from ..core.errors import ConfigError, MissingDependencyError, require
+from ..core.pathlike import PathLike
 
 BITSTREAM_ENV = "SUPERPOINT_DPU_BITSTREAM"  # a custom bitstream, used when load_overlay gets none
 BOARD_ENV = "SUPERPOINT_DPU_BOARD"  # overrides board detection
@@ -73,11 +74,15 @@ class BoardOverlay:
         """The fingerprint an xmodel needs on an overlay of ``vitis_ai`` (by default the prebuilt one's)."""
         version = vitis_ai or self.overlay_vitis_ai
         if not self.fingerprints:
-            raise ConfigError(f"the {self.dpu} {self.size} fingerprint of {self.title} is {_UNKNOWN}; check a "
-                              f"compiled xmodel with `superpoint-dpu inspect` against the board's own overlay")
+            raise ConfigError(
+                f"the {self.dpu} {self.size} fingerprint of {self.title} is {_UNKNOWN}; check a "
+                f"compiled xmodel with `superpoint-dpu inspect` against the board's own overlay"
+            )
         if version not in self.fingerprints:
-            raise ConfigError(f"no known {self.dpu} {self.size} fingerprint for Vitis AI {version!r}; known "
-                              f"versions: {', '.join(self.fingerprints)}")
+            raise ConfigError(
+                f"no known {self.dpu} {self.size} fingerprint for Vitis AI {version!r}; known "
+                f"versions: {', '.join(self.fingerprints)}"
+            )
         return self.fingerprints[version]
 
     def versions_of(self, fingerprint: int) -> List[str]:
@@ -138,11 +143,15 @@ def detect_board() -> BoardOverlay:
         try:
             return get_board(pynq_board)
         except ConfigError:
-            raise ConfigError(f"${PYNQ_BOARD_ENV} is {pynq_board!r}, which is not a supported board "
-                              f"({', '.join(BOARDS)}); pass board=... or set ${BOARD_ENV}") from None
+            raise ConfigError(
+                f"${PYNQ_BOARD_ENV} is {pynq_board!r}, which is not a supported board "
+                f"({', '.join(BOARDS)}); pass board=... or set ${BOARD_ENV}"
+            ) from None
     seen = f"{DEVICE_TREE_MODEL} reads {model.strip(chr(0) + ' ')!r}" if model else f"{DEVICE_TREE_MODEL} is absent"
-    raise ConfigError(f"cannot tell which board this is: {seen} and ${PYNQ_BOARD_ENV} is not set; pass board=... "
-                      f"or set ${BOARD_ENV} to one of {', '.join(BOARDS)}")
+    raise ConfigError(
+        f"cannot tell which board this is: {seen} and ${PYNQ_BOARD_ENV} is not set; pass board=... "
+        f"or set ${BOARD_ENV} to one of {', '.join(BOARDS)}"
+    )
 
 
 def _read_model_string() -> str:
@@ -168,8 +177,9 @@ class OverlayFiles:
     source: str
 
 
-def locate_overlay(board: Optional[str] = None, bitstream: Optional[PathLike] = None,
-                   pynq_dpu_dir: Optional[PathLike] = None) -> OverlayFiles:
+def locate_overlay(
+    board: Optional[str] = None, bitstream: Optional[PathLike] = None, pynq_dpu_dir: Optional[PathLike] = None
+) -> OverlayFiles:
     """Find the bitstream (``bitstream``, else $SUPERPOINT_DPU_BITSTREAM, else ``pynq_dpu_dir``/dpu.bit) and
     its .xclbin, and check both exist; ``board`` defaults to the detected one."""
     spec = get_board(board) if board else detect_board()
@@ -181,27 +191,36 @@ def locate_overlay(board: Optional[str] = None, bitstream: Optional[PathLike] = 
     elif pynq_dpu_dir is not None:
         path, source = Path(pynq_dpu_dir) / spec.bitstream, "pynq_dpu's package folder"
     else:
-        raise ConfigError(f"no bitstream: pass bitstream=..., set ${BITSTREAM_ENV}, or install the {spec.title} "
-                          f"overlay with `pip install pynq-dpu==2.5 --no-build-isolation` (it puts "
-                          f"{spec.bitstream} in pynq_dpu's package folder)")
+        raise ConfigError(
+            f"no bitstream: pass bitstream=..., set ${BITSTREAM_ENV}, or install the {spec.title} "
+            f"overlay with `pip install pynq-dpu==2.5 --no-build-isolation` (it puts "
+            f"{spec.bitstream} in pynq_dpu's package folder)"
+        )
     if not path.is_file():
-        raise ConfigError(f"bitstream {path} (from {source}) does not exist; reinstall the {spec.overlay} overlay "
-                          f"(`pip install pynq-dpu==2.5 --no-build-isolation` in the PYNQ venv), or point "
-                          f"${BITSTREAM_ENV} or bitstream=... at a .bit file")
+        raise ConfigError(
+            f"bitstream {path} (from {source}) does not exist; reinstall the {spec.overlay} overlay "
+            f"(`pip install pynq-dpu==2.5 --no-build-isolation` in the PYNQ venv), or point "
+            f"${BITSTREAM_ENV} or bitstream=... at a .bit file"
+        )
     if path.suffix != ".bit":
-        raise ConfigError(f"bitstream {path} (from {source}) does not end in .bit; pynq_dpu's DpuOverlay takes the "
-                          ".bit file and finds the .xclbin next to it")
+        raise ConfigError(
+            f"bitstream {path} (from {source}) does not end in .bit; pynq_dpu's DpuOverlay takes the "
+            ".bit file and finds the .xclbin next to it"
+        )
     xclbin = pynq_dpu_xclbin(path)
     if not xclbin.is_file():
         naive = path.with_suffix(".xclbin")
         if naive != xclbin and naive.is_file():
-            hint = (f"{naive.name} exists, but pynq_dpu strips the characters '.', 'b', 'i', 't' from the end of "
-                    f"{path.name!r} and so looks for {xclbin.name!r}: copy {naive.name} to {xclbin.name}, or "
-                    "rename both so the name before '.bit' does not end in one of those characters")
+            hint = (
+                f"{naive.name} exists, but pynq_dpu strips the characters '.', 'b', 'i', 't' from the end of "
+                f"{path.name!r} and so looks for {xclbin.name!r}: copy {naive.name} to {xclbin.name}, or "
+                "rename both so the name before '.bit' does not end in one of those characters"
+            )
         else:
             hint = f"put the .xclbin built with this bitstream there, named {xclbin.name}"
-        raise ConfigError(f"bitstream {path} (from {source}) has no {xclbin} next to it, which pynq_dpu's "
-                          f"DpuOverlay needs: {hint}")
+        raise ConfigError(
+            f"bitstream {path} (from {source}) has no {xclbin} next to it, which pynq_dpu's DpuOverlay needs: {hint}"
+        )
     return OverlayFiles(spec, path, xclbin, source)
 
 
@@ -227,8 +246,10 @@ def load_overlay(board: Optional[str] = None, bitstream: Optional[PathLike] = No
     try:
         return pynq_dpu.DpuOverlay(str(files.bitstream))
     except (FileNotFoundError, ValueError) as exc:  # dpu.py@v2.5.0: no .bit, no .xclbin, no /usr/lib
-        raise ConfigError(f"pynq_dpu could not program {files.bitstream} ({exc}); reinstall the {files.board.overlay}"
-                          f" overlay or point ${BITSTREAM_ENV} at a .bit with its .xclbin") from exc
+        raise ConfigError(
+            f"pynq_dpu could not program {files.bitstream} ({exc}); reinstall the {files.board.overlay}"
+            f" overlay or point ${BITSTREAM_ENV} at a .bit with its .xclbin"
+        ) from exc
 
 
 def xclbin_for_vart(overlay) -> Optional[str]:
@@ -251,11 +272,15 @@ def xclbin_for_vart(overlay) -> Optional[str]:
         shutil.copyfile(str(xclbin), str(tmp))
         os.replace(str(tmp), str(target))
     except OSError as exc:
-        raise ConfigError(f"cannot put {xclbin.name} at {target} ({exc}), where /etc/vart.conf sends VART: run as "
-                          f"root (Jupyter on Kria-PYNQ does), or name the bitstream dpu.bit and its .xclbin "
-                          f"dpu.xclbin in a folder of their own") from exc
-    return (f"custom bitstream {Path(bitfile).name}: its {xclbin.name} copied to {target}, the file /etc/vart.conf "
-            f"names (pynq_dpu always points it there)")
+        raise ConfigError(
+            f"cannot put {xclbin.name} at {target} ({exc}), where /etc/vart.conf sends VART: run as "
+            f"root (Jupyter on Kria-PYNQ does), or name the bitstream dpu.bit and its .xclbin "
+            f"dpu.xclbin in a folder of their own"
+        ) from exc
+    return (
+        f"custom bitstream {Path(bitfile).name}: its {xclbin.name} copied to {target}, the file /etc/vart.conf "
+        f"names (pynq_dpu always points it there)"
+    )
 
 
 def _import_pynq_dpu():
@@ -265,12 +290,28 @@ def _import_pynq_dpu():
         raise MissingDependencyError(
             f"{exc}. On the board, inside the PYNQ venv (/usr/local/share/pynq-venv) that is "
             "`pip install pynq-dpu==2.5 --no-build-isolation`; pynq_dpu needs vart and a DPU, so on a PC use the "
-            "emulation backend instead") from exc.__cause__
+            "emulation backend instead"
+        ) from exc.__cause__
 
 
 def manifest() -> List[dict]:
     """The board table as JSON-serialisable rows (fingerprints as hex, unknown values as None)."""
-    return [{"board": b.name, "title": b.title, "dpu": b.dpu, "size": b.size, "target": b.target,
-             "cores": b.cores, "clock_mhz": b.clock_mhz, "dsp_clock_mhz": b.dsp_clock_mhz,
-             "fingerprints": b.fingerprint_text, "overlay": b.overlay, "overlay_vitis_ai": b.overlay_vitis_ai,
-             "bitstream": b.bitstream, "xclbin": b.xclbin, "softmax_ip": b.softmax_ip} for b in BOARDS.values()]
+    return [
+        {
+            "board": b.name,
+            "title": b.title,
+            "dpu": b.dpu,
+            "size": b.size,
+            "target": b.target,
+            "cores": b.cores,
+            "clock_mhz": b.clock_mhz,
+            "dsp_clock_mhz": b.dsp_clock_mhz,
+            "fingerprints": b.fingerprint_text,
+            "overlay": b.overlay,
+            "overlay_vitis_ai": b.overlay_vitis_ai,
+            "bitstream": b.bitstream,
+            "xclbin": b.xclbin,
+            "softmax_ip": b.softmax_ip,
+        }
+        for b in BOARDS.values()
+    ]

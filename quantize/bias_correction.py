@@ -16,12 +16,13 @@ where the corrected bias needs the range, never past the DPU's limit on shift_bi
 layer against the float layer fed with the same quantised input (so it misses the accumulated shift), caps
 the step, and re-quantises the bias with a scale of its own choice; hence this pass.
 """
+
 import math
 from typing import Dict, List, Sequence
 
 import numpy as np
 
-from ..runtime.fixed_point import SHIFT_CUT_RANGE, float2fix, shift_bias_range
+from ..core.fixed_point import SHIFT_CUT_RANGE, float2fix, shift_bias_range
 from .outliers import _fp32_name
 from .ptq import QuantizationError, graph_index
 
@@ -49,8 +50,17 @@ def correctable_convs(model) -> List[Dict[str, object]]:
         if nxt is not None and nxt.op_type == "Relu":
             nxt = consumers.get(nxt.output[0], [None])[0]
         fp_out = _fp(values, nxt.input[1]) if nxt is not None and nxt.op_type == "QuantizeLinear" else None
-        convs.append({"conv": conv.name, "output": out, "bias": bias.input[0], "bias_scale": bias.input[1],
-                      "fp_w": _fp(values, weight.input[1]), "fp_in": _fp(values, x.input[1]), "fp_out": fp_out})
+        convs.append(
+            {
+                "conv": conv.name,
+                "output": out,
+                "bias": bias.input[0],
+                "bias_scale": bias.input[1],
+                "fp_w": _fp(values, weight.input[1]),
+                "fp_in": _fp(values, x.input[1]),
+                "fp_out": fp_out,
+            }
+        )
     return convs
 
 
@@ -105,14 +115,13 @@ def correct_biases(fp32_model, int8_model, images: np.ndarray) -> List[str]:
         else:
             low, high = shift_bias_range(SHIFT_CUT_RANGE[1])
         lowest_fp = c["fp_w"] + c["fp_in"] - high  # fp_bias = fp_w + fp_in - shift_bias
-        while fp > lowest_fp and np.abs(corrected).max() * 2.0 ** fp > 127.5:
+        while fp > lowest_fp and np.abs(corrected).max() * 2.0**fp > 127.5:
             fp -= 1
         if not low <= c["fp_w"] + c["fp_in"] - fp <= high:
             raise QuantizationError(f"{c['conv']}: no bias fix point within the DPU's shift_bias limits")
         codes = float2fix(corrected, fp, 8, "STD_ROUND")
         inits[c["bias"]].CopyFrom(numpy_helper.from_array(codes, c["bias"]))
-        inits[c["bias_scale"]].CopyFrom(numpy_helper.from_array(np.array(2.0 ** -fp, np.float32), c["bias_scale"]))
+        inits[c["bias_scale"]].CopyFrom(numpy_helper.from_array(np.array(2.0**-fp, np.float32), c["bias_scale"]))
         moved = f", bias fix point {old_fp} -> {fp}" if fp != old_fp else ""
         lines.append(f"{c['conv']}: mean shift up to {np.abs(shift).max():.3g} removed{moved}")
     return lines
-

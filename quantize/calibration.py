@@ -4,6 +4,7 @@ runtime preprocessing at a chosen input size, served through an onnxruntime-styl
 The reader is the seam between data and quantiser (as in onnxruntime's quantisation tools):
 amd-quark, the fidelity report and the Vitis AI scripts all consume the same images.
 """
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -11,8 +12,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from ..runtime.errors import ImageError, SuperPointDpuError
-from ..runtime.io import read_image
+from ..core.errors import ImageError, SuperPointDpuError
+from ..core.io import read_image
 from ..runtime.preprocess import fit_to_size, preprocess
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
@@ -43,8 +44,15 @@ def list_images(folder, recursive: bool = True) -> List[Path]:
     return sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def load_calibration_set(folders, height: int, width: int, num_images: Optional[int] = None, seed: int = 0,
-                         exclude: Sequence = (), progress: bool = True) -> CalibrationSet:
+def load_calibration_set(
+    folders,
+    height: int,
+    width: int,
+    num_images: Optional[int] = None,
+    seed: int = 0,
+    exclude: Sequence = (),
+    progress: bool = True,
+) -> CalibrationSet:
     """Up to ``num_images`` images sampled (seeded) from ``folders``, fitted to HxW and preprocessed.
 
     Unreadable files are skipped and reported; CalibrationError if none is left. ``exclude``
@@ -53,12 +61,17 @@ def load_calibration_set(folders, height: int, width: int, num_images: Optional[
     if isinstance(folders, (str, Path)):
         folders = [folders]
     excluded = [Path(e).resolve() for e in exclude]
-    files = [p for f in folders for p in list_images(f)
-             if not any(ex == p.resolve() or ex in p.resolve().parents for ex in excluded)]
+    files = [
+        p
+        for f in folders
+        for p in list_images(f)
+        if not any(ex == p.resolve() or ex in p.resolve().parents for ex in excluded)
+    ]
     if not files:
         raise CalibrationError(
             f"no image files ({', '.join(IMAGE_SUFFIXES)}) in {', '.join(map(str, folders))}; "
-            f"point --images at a folder of real pictures (not the evaluation pairs)")
+            f"point --images at a folder of real pictures (not the evaluation pairs)"
+        )
     rng = np.random.default_rng(seed)
     if num_images is not None and num_images < len(files):
         files = [files[i] for i in sorted(rng.choice(len(files), size=num_images, replace=False))]
@@ -71,8 +84,9 @@ def load_calibration_set(folders, height: int, width: int, num_images: Optional[
         except ImageError as exc:
             skipped.append((str(path), str(exc)))
     if not images:
-        raise CalibrationError(f"none of the {len(files)} calibration files could be read; first problem: "
-                               f"{skipped[0][1]}")
+        raise CalibrationError(
+            f"none of the {len(files)} calibration files could be read; first problem: {skipped[0][1]}"
+        )
     return CalibrationSet(np.stack(images), used, skipped)
 
 

@@ -7,7 +7,7 @@ from one viewpoint is averaged away; a repeatable one survives. Labels are cache
 folder (one .npz per image plus labels.json with the settings), written atomically, and
 reused when the settings, size, weights and image file are the same.
 """
-import hashlib
+
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -17,11 +17,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..runtime.errors import ConfigError
-from ..runtime.io import write_bytes_atomic, write_json_atomic
+from ..core.artifacts import sha256_of
+from ..core.contract import CELL, DEFAULT_BORDER, DEFAULT_NMS_RADIUS, DEFAULT_THRESHOLD
+from ..core.errors import ConfigError
+from ..core.io import write_bytes_atomic, write_json_atomic
 from ..runtime.nms import nms
-
-CELL = 8
 
 
 @dataclass(frozen=True)
@@ -33,9 +33,9 @@ class AdaptationConfig:
     rotation_deg: float = 20.0  # rotation about the centre in [-r, r]
     perspective: float = 0.1  # each corner moved by up to this fraction of the image size
     translation: float = 0.1  # shift by up to this fraction of the image size
-    threshold: float = 0.015
-    nms_radius: int = 4
-    border: int = 4
+    threshold: float = DEFAULT_THRESHOLD
+    nms_radius: int = DEFAULT_NMS_RADIUS
+    border: int = DEFAULT_BORDER
     valid_margin: int = 3  # pixels of each warp's border whose detections are not counted
     batch: int = 8
     seed: int = 0
@@ -96,8 +96,7 @@ def detect_points(heatmap: np.ndarray, config: AdaptationConfig):
     return np.stack([xs[keep], ys[keep]], axis=1).astype(np.float32).reshape(-1, 2), scores[keep]
 
 
-def adapt(network, image: np.ndarray, config: AdaptationConfig, rng: np.random.Generator,
-          device: str = "cpu") -> Label:
+def adapt(network, image: np.ndarray, config: AdaptationConfig, rng: np.random.Generator, device: str = "cpu") -> Label:
     """Homographic Adaptation of one preprocessed image [H, W] in [0, 1]."""
     height, width = image.shape
     hs = [np.eye(3)] + [random_homography(rng, height, width, config) for _ in range(config.num_homographies - 1)]
@@ -106,7 +105,7 @@ def adapt(network, image: np.ndarray, config: AdaptationConfig, rng: np.random.G
     ones = np.ones((height, width), np.float32)
     kernel = np.ones((2 * config.valid_margin + 1,) * 2, np.uint8)
     for start in range(0, len(hs), config.batch):
-        chunk = hs[start:start + config.batch]
+        chunk = hs[start : start + config.batch]
         warped = np.stack([cv2.warpPerspective(image, h, (width, height), flags=cv2.INTER_LINEAR) for h in chunk])
         heat = dense_heatmap(network, warped, device)
         for h, hm in zip(chunk, heat):
@@ -122,7 +121,7 @@ def adapt(network, image: np.ndarray, config: AdaptationConfig, rng: np.random.G
 
 
 def _file_key(path: str) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    return sha256_of(path)[:16]
 
 
 def label_file(folder: Path, index: int, path: str) -> Path:
@@ -133,8 +132,15 @@ def _settings(config: AdaptationConfig, height: int, width: int, weights_sha256:
     return {"config": asdict(config), "size": [height, width], "weights_sha256": weights_sha256}
 
 
-def make_labels(images: np.ndarray, paths: Sequence[str], out_dir, config: AdaptationConfig = AdaptationConfig(),
-                weights=None, device: str = "cpu", progress: bool = True) -> Path:
+def make_labels(
+    images: np.ndarray,
+    paths: Sequence[str],
+    out_dir,
+    config: AdaptationConfig = AdaptationConfig(),
+    weights=None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> Path:
     """Labels of preprocessed ``images`` [N, H, W] (files ``paths``) into ``out_dir``; returns labels.json.
 
     Cached: an image whose .npz exists for the same settings and file hash is not recomputed.
@@ -151,8 +157,9 @@ def make_labels(images: np.ndarray, paths: Sequence[str], out_dir, config: Adapt
     same = {k: old.get(k) for k in settings} == settings
     old_files = {e["file"]: e for e in old.get("labels", [])} if same else {}
     entries: List[Dict] = []
-    for k, (image, path) in enumerate(tqdm(list(zip(images, paths)), desc="homographic adaptation",
-                                           unit="img", disable=not progress)):
+    for k, (image, path) in enumerate(
+        tqdm(list(zip(images, paths)), desc="homographic adaptation", unit="img", disable=not progress)
+    ):
         target = label_file(out_dir, k, path)
         key = _file_key(path)
         cached = old_files.get(target.name)
@@ -160,8 +167,7 @@ def make_labels(images: np.ndarray, paths: Sequence[str], out_dir, config: Adapt
             rng = np.random.default_rng([config.seed, k])
             label = adapt(network, image, config, rng, device)
             write_bytes_atomic(target, _npz_bytes(label))
-            cached = {"file": target.name, "image": str(path), "image_sha256": key,
-                      "points": int(len(label.keypoints))}
+            cached = {"file": target.name, "image": str(path), "image_sha256": key, "points": int(len(label.keypoints))}
         entries.append({**cached, "image": str(path)})  # same file and content, maybe another folder now
     write_json_atomic(index_path, {**settings, "labels": entries})
     return index_path
@@ -171,8 +177,9 @@ def _npz_bytes(label: Label) -> bytes:
     import io
 
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, keypoints=label.keypoints, scores=label.scores,
-                        heatmap=label.heatmap.astype(np.float16))
+    np.savez_compressed(
+        buffer, keypoints=label.keypoints, scores=label.scores, heatmap=label.heatmap.astype(np.float16)
+    )
     return buffer.getvalue()
 
 
@@ -189,10 +196,13 @@ def load_labels(out_dir, paths: Optional[Sequence[str]] = None, size=None) -> Li
         raise ConfigError(f"{out_dir} holds no labels.json; create the labels with `superpoint-dpu labels`")
     index = json.loads(index_path.read_text())
     if size is not None and list(size) != index["size"]:
-        raise ConfigError(f"the labels in {out_dir} are {index['size'][0]}x{index['size'][1]}, training is "
-                          f"{size[0]}x{size[1]}; make labels at the training size")
+        raise ConfigError(
+            f"the labels in {out_dir} are {index['size'][0]}x{index['size'][1]}, training is "
+            f"{size[0]}x{size[1]}; make labels at the training size"
+        )
     entries = index["labels"]
     if paths is not None and [e["image"] for e in entries] != [str(p) for p in paths]:
-        raise ConfigError(f"the labels in {out_dir} were made for other images; rerun `superpoint-dpu labels` "
-                          f"with the same --images")
+        raise ConfigError(
+            f"the labels in {out_dir} were made for other images; rerun `superpoint-dpu labels` with the same --images"
+        )
     return [load_label(out_dir / e["file"]) for e in entries]

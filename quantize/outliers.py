@@ -9,12 +9,13 @@ gets the power-of-two step that minimises the squared error over the interior ce
 of ``ring`` cells ignored), never coarser than the calibrator's choice; the border cells saturate.
 The DPU limit shift_cut = fp_w + fp_in - fp_out in [0, 16] is kept for every conv.
 """
+
 import math
 from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from ..runtime.fixed_point import SHIFT_CUT_RANGE
+from ..core.fixed_point import SHIFT_CUT_RANGE, mse_fix_point, squared_error
 from .ptq import QuantizationError, _values, graph_index
 
 
@@ -45,7 +46,7 @@ def set_fix_points(model, overrides: Dict[str, int]) -> None:
     inits = {t.name: t for t in model.graph.initializer}
     for tensor, fp in overrides.items():
         for name in scales[tensor]:
-            inits[name].CopyFrom(numpy_helper.from_array(np.array(2.0 ** -fp, np.float32), name))
+            inits[name].CopyFrom(numpy_helper.from_array(np.array(2.0**-fp, np.float32), name))
 
 
 def conv_shift_cuts(model) -> List[Tuple[str, int]]:
@@ -79,8 +80,9 @@ def _fp32_name(tensor: str) -> str:
     return tensor[: -len(suffix)] if tensor.endswith(suffix) else tensor
 
 
-def interior_fix_points(fp32_path, int8_model, images: np.ndarray, ring: int = 1, max_raise: int = 4,
-                        strides: Sequence[int] = (8,)) -> Dict[str, Tuple[int, int, float, float]]:
+def interior_fix_points(
+    fp32_path, int8_model, images: np.ndarray, ring: int = 1, max_raise: int = 4, strides: Sequence[int] = (8,)
+) -> Dict[str, Tuple[int, int, float, float]]:
     """{tensor: (old fp, new fp, interior MSE old, new)} for the activations at 1/stride resolution
     (``strides``), each given the interior-MSE-optimal fix point (finer only, at most ``max_raise``);
     the ring is ``ring`` cells of 8 pixels, i.e. ring * 8 / stride positions of the tensor."""
@@ -99,8 +101,7 @@ def interior_fix_points(fp32_path, int8_model, images: np.ndarray, ring: int = 1
     session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
     outputs = [o.name for o in session.get_outputs()]
     wanted = set(names.values())
-    errors: Dict[str, Dict[int, float]] = {}
-    counts: Dict[str, int] = {}
+    interiors: Dict[str, List[np.ndarray]] = {}
     for image in images:
         result = dict(zip(outputs, session.run(None, {session.get_inputs()[0].name: image[None, None]})))
         for tensor, name in names.items():
@@ -111,21 +112,20 @@ def interior_fix_points(fp32_path, int8_model, images: np.ndarray, ring: int = 1
             if stride not in strides or value.shape[2:] != (height // stride, width // stride):
                 continue
             r = ring * 8 // stride
-            inner = value[:, :, r:value.shape[2] - r, r:value.shape[3] - r].astype(np.float64)
-            for fp in range(current[tensor], current[tensor] + max_raise + 1):
-                q = np.clip(np.floor(inner * 2.0 ** fp + 0.5), -128, 127) * 2.0 ** -fp
-                errors.setdefault(tensor, {}).setdefault(fp, 0.0)
-                errors[tensor][fp] += float(((q - inner) ** 2).sum())
-            counts[tensor] = counts.get(tensor, 0) + inner.size
+            interiors.setdefault(tensor, []).append(value[:, :, r : value.shape[2] - r, r : value.shape[3] - r])
     result = {}
-    for tensor, by_fp in errors.items():
-        best = min(by_fp, key=lambda fp: (by_fp[fp], -fp))
-        result[tensor] = (current[tensor], best, by_fp[current[tensor]] / counts[tensor], by_fp[best] / counts[tensor])
+    for tensor, inner in interiors.items():
+        old = current[tensor]
+        best = mse_fix_point(inner, candidates=range(old, old + max_raise + 1))
+        count = sum(a.size for a in inner)
+        errors = {fp: sum(squared_error(a, fp) for a in inner) / count for fp in {old, best}}
+        result[tensor] = (old, best, errors[old], errors[best])
     return result
 
 
-def apply_interior_fix_points(fp32_path, int8_path, images: np.ndarray, ring: int = 1,
-                              strides: Sequence[int] = (8,)) -> List[str]:
+def apply_interior_fix_points(
+    fp32_path, int8_path, images: np.ndarray, ring: int = 1, strides: Sequence[int] = (8,)
+) -> List[str]:
     """Rewrite ``int8_path`` in place with interior-MSE fix points; return what changed (for the report)."""
     import onnx
 
@@ -139,14 +139,16 @@ def apply_interior_fix_points(fp32_path, int8_path, images: np.ndarray, ring: in
         for fp in range(new, old, -1):
             set_fix_points(model, {tensor: fp})
             if all(SHIFT_CUT_RANGE[0] <= cut <= SHIFT_CUT_RANGE[1] for _, cut in conv_shift_cuts(model)):
-                applied.append(f"{tensor}: fix point {old} -> {fp} (interior MSE "
-                               f"{choices[tensor][2]:.3g} -> {choices[tensor][3]:.3g})")
+                applied.append(
+                    f"{tensor}: fix point {old} -> {fp} (interior MSE "
+                    f"{choices[tensor][2]:.3g} -> {choices[tensor][3]:.3g})"
+                )
                 break
             set_fix_points(model, {tensor: old})
     for name, cut in conv_shift_cuts(model):
         if not SHIFT_CUT_RANGE[0] <= cut <= SHIFT_CUT_RANGE[1]:
             raise QuantizationError(f"{name}: shift_cut {cut} outside {SHIFT_CUT_RANGE}")
-    from ..runtime.io import write_bytes_atomic
+    from ..core.io import write_bytes_atomic
 
     write_bytes_atomic(int8_path, model.SerializeToString())
     return applied

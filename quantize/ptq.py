@@ -7,6 +7,7 @@ the open layout's BatchNorm-after-ReLU is already rewritten exactly into a per-c
 equalisation is applied; the report says so. After quantisation every scale is checked to be an
 exact power of two and every zero point 0; anything else fails loudly.
 """
+
 import contextlib
 import io
 import math
@@ -19,7 +20,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from ..runtime.errors import SuperPointDpuError, require
+from ..core.errors import SuperPointDpuError, require
 from .calibration import CalibrationReader, CalibrationSet
 
 # amd-quark's Percentile calibration yields float (not power-of-two) bias scales: not offered.
@@ -89,28 +90,43 @@ def _quark_config(config: PtqConfig, num_images: int, verbose: bool = False):
     algos = []
     if config.algorithm != "none":
         cls = AdaRoundConfig if config.algorithm == "adaround" else AdaQuantConfig
-        kwargs = {"num_iterations": config.iterations, "batch_size": 1, "num_batches": max(1, num_images),
-                  "fixed_seed": config.seed}
+        kwargs = {
+            "num_iterations": config.iterations,
+            "batch_size": 1,
+            "num_batches": max(1, num_images),
+            "fixed_seed": config.seed,
+        }
         if config.learning_rate is not None:
             kwargs["learning_rate"] = config.learning_rate
         algos.append(cls(**kwargs))
-    return QConfig(global_config=QLayerConfig(input_tensors=activation, weight=weight),
-                   algo_config=algos, extra_options={"ForceQuantizeNoInputCheck": True})
+    return QConfig(
+        global_config=QLayerConfig(input_tensors=activation, weight=weight),
+        algo_config=algos,
+        extra_options={"ForceQuantizeNoInputCheck": True},
+    )
 
 
-def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqConfig = PtqConfig(),
-                  rewrites: Optional[List[str]] = None, verbose: bool = False) -> PtqReport:
+def quantize_onnx(
+    fp32_path,
+    out_path,
+    calibration: CalibrationSet,
+    config: PtqConfig = PtqConfig(),
+    rewrites: Optional[List[str]] = None,
+    verbose: bool = False,
+) -> PtqReport:
     """Quantise ``fp32_path`` to a QDQ ONNX at ``out_path`` (atomically) and write ``out_path``.json."""
     import onnx
 
-    from ..runtime.backends import onnx_session, describe_onnx_model
+    from ..runtime.backends import describe_onnx_model, onnx_session
 
     fp32_path, out_path = Path(fp32_path).resolve(), Path(out_path).resolve()
     session = onnx_session(fp32_path, None)
     (height, width), _ = describe_onnx_model(session, fp32_path)
     if calibration.images.shape[1:] != (height, width):
-        raise QuantizationError(f"calibration images are {calibration.images.shape[1]}x{calibration.images.shape[2]} "
-                                f"but {fp32_path} takes {height}x{width}; load them at the model's size")
+        raise QuantizationError(
+            f"calibration images are {calibration.images.shape[1]}x{calibration.images.shape[2]} "
+            f"but {fp32_path} takes {height}x{width}; load them at the model's size"
+        )
     quark_config = _quark_config(config, len(calibration), verbose)
     from quark.onnx import ModelQuantizer
 
@@ -132,14 +148,19 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
             from .outliers import apply_interior_fix_points
 
             rewrites = list(rewrites or []) + [
-                "outlier-aware fix point: " + line for line in apply_interior_fix_points(
-                    fp32_path, tmp, calibration.images, config.border_ring, config.ring_strides)]
+                "outlier-aware fix point: " + line
+                for line in apply_interior_fix_points(
+                    fp32_path, tmp, calibration.images, config.border_ring, config.ring_strides
+                )
+            ]
         model = onnx.load(tmp)
         if config.bias_correction:
             from .bias_correction import correct_biases
 
-            rewrites = list(rewrites or []) + ["bias correction: " + line for line in correct_biases(
-                onnx.load(str(fp32_path)), model, calibration.images)]
+            rewrites = list(rewrites or []) + [
+                "bias correction: " + line
+                for line in correct_biases(onnx.load(str(fp32_path)), model, calibration.images)
+            ]
             onnx.save(model, tmp)
         tensors = check_dpu_quantization(model)
         os.replace(tmp, out_path)
@@ -150,9 +171,17 @@ def quantize_onnx(fp32_path, out_path, calibration: CalibrationSet, config: PtqC
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    report = PtqReport(str(out_path), str(fp32_path), asdict(config), calibration.paths,
-                       [list(s) for s in calibration.skipped], time.perf_counter() - t0, rewrites or [], tensors)
-    from ..runtime.io import write_json_atomic
+    report = PtqReport(
+        str(out_path),
+        str(fp32_path),
+        asdict(config),
+        calibration.paths,
+        [list(s) for s in calibration.skipped],
+        time.perf_counter() - t0,
+        rewrites or [],
+        tensors,
+    )
+    from ..core.io import write_json_atomic
 
     write_json_atomic(report_path(out_path), report.to_dict())
     return report
@@ -232,24 +261,25 @@ def check_dpu_quantization(model) -> List[QuantizedTensor]:
 
 def format_report(report: PtqReport) -> str:
     acts = [t for t in report.tensors if t.kind == "activation"]
-    lines = [f"quantised {report.fp32_model} -> {report.model} in {report.seconds:.1f} s "
-             f"({report.config['method']}, {report.config['algorithm']}, {len(report.calibration_images)} images)",
-             f"{len(report.tensors)} quantised tensors, all power-of-two scales with zero point 0; "
-             f"activation fix points: " + ", ".join(str(t.fix_point) for t in acts)]
+    lines = [
+        f"quantised {report.fp32_model} -> {report.model} in {report.seconds:.1f} s "
+        f"({report.config['method']}, {report.config['algorithm']}, {len(report.calibration_images)} images)",
+        f"{len(report.tensors)} quantised tensors, all power-of-two scales with zero point 0; "
+        f"activation fix points: " + ", ".join(str(t.fix_point) for t in acts),
+    ]
     lines += [f"rewrite: {r}" for r in report.rewrites]
     if report.skipped_images:
         lines.append(f"skipped {len(report.skipped_images)} unreadable calibration files")
     return "\n".join(lines)
 
 
-
 def export_deployable(weights, path, height: int, width: int, equalization: bool = True) -> List[str]:
     """Export the deployable FP32 form of ``weights`` to ``path``; return the rewrites done."""
+    import torch
+
     from ..models.deployable import deployable, max_relative_difference
     from ..models.export import export_onnx, probe_image
     from ..models.weights import load_superpoint
-
-    import torch
 
     net, info = load_superpoint(weights)
     model = deployable(net, equalization=equalization)
@@ -259,20 +289,34 @@ def export_deployable(weights, path, height: int, width: int, equalization: bool
     export_onnx(model, path, height, width, metadata={"weights_sha256": info.sha256, "form": "deployable"})
     rewrites = []
     if info.layout == "open":
-        rewrites += ["10 BatchNorms after ReLU (which cannot fold into their conv) kept as per-channel affines: "
-                     "depthwise 1x1 convs, a DPU op",
-                     "2 BatchNorms right after the heads' last convs folded into them"]
+        rewrites += [
+            "10 BatchNorms after ReLU (which cannot fold into their conv) kept as per-channel affines: "
+            "depthwise 1x1 convs, a DPU op",
+            "2 BatchNorms right after the heads' last convs folded into them",
+        ]
     if equalization:
-        rewrites.append("three-way equalisation per unit (conv output channel, affine weight, consumer input "
-                        "channel to their geometric mean; exact through ReLU and max-pool), 8 sweeps")
+        rewrites.append(
+            "three-way equalisation per unit (conv output channel, affine weight, consumer input "
+            "channel to their geometric mean; exact through ReLU and max-pool), 8 sweeps"
+        )
     rewrites.append(f"max relative difference to the loaded network: semi {diff['semi']:.1e}, desc {diff['desc']:.1e}")
     return rewrites
 
 
-def quantize_superpoint(images, height: int, width: int, out_path, weights=None, fp32_path=None,
-                        config: PtqConfig = PtqConfig(), num_images: Optional[int] = None,
-                        exclude=(), equalization: bool = True, progress: bool = True,
-                        verbose: bool = False) -> PtqReport:
+def quantize_superpoint(
+    images,
+    height: int,
+    width: int,
+    out_path,
+    weights=None,
+    fp32_path=None,
+    config: PtqConfig = PtqConfig(),
+    num_images: Optional[int] = None,
+    exclude=(),
+    equalization: bool = True,
+    progress: bool = True,
+    verbose: bool = False,
+) -> PtqReport:
     """Calibrate on ``images`` and quantise: the FP32 model given, or the deployable form of ``weights``.
 
     Without ``fp32_path`` the deployable FP32 model is written next to the output as *_fp32.onnx
@@ -285,8 +329,28 @@ def quantize_superpoint(images, height: int, width: int, out_path, weights=None,
         fp32_path = out_path.with_name(out_path.stem + "_fp32.onnx")
         rewrites = export_deployable(weights, fp32_path, height, width, equalization)
     else:
-        rewrites = ["FP32 model used as given (no rewrite by superpoint-dpu); amd-quark converts any "
-                    "BatchNormalization it cannot fold into a Conv"]
-    calibration = load_calibration_set(images, height, width, num_images=num_images, seed=config.seed,
-                                       exclude=exclude, progress=progress)
+        rewrites = [
+            "FP32 model used as given (no rewrite by superpoint-dpu); amd-quark converts any "
+            "BatchNormalization it cannot fold into a Conv"
+        ]
+    calibration = load_calibration_set(
+        images, height, width, num_images=num_images, seed=config.seed, exclude=exclude, progress=progress
+    )
     return quantize_onnx(fp32_path, out_path, calibration, config, rewrites, verbose)
+
+
+def cached_int8_model(weights, height: int, width: int, progress: bool = True) -> Path:
+    """The INT8 model of ``weights`` at HxW, quantised on the bundled TUM frames with the default recipe, in the
+    artifact cache (core/artifacts.py; the key holds the weights and the recipe, so a changed default quantises
+    again)."""
+    from ..core.artifacts import artifact_path, cache_key, sample_path, sha256_of
+    from ..models.weights import resolve_weights
+
+    path, _ = resolve_weights(weights)
+    recipe = repr(sorted(asdict(PtqConfig()).items()))
+    target = artifact_path("int8", cache_key(sha256_of(path), recipe), f"{height}x{width}_int8.onnx")
+    if not target.is_file() or not target.with_name(target.stem + "_fp32.onnx").is_file():
+        if progress:
+            print(f"quantising the INT8 model once ({height}x{width}, calibration on {sample_path('tum_fr2_desk')})")
+        quantize_superpoint([sample_path("tum_fr2_desk")], height, width, target, weights=path, progress=progress)
+    return target

@@ -1,4 +1,4 @@
-"""Export of a QAT checkpoint (quantize/qat.py): QDQ ONNX for the emulation, the Vitis AI hand-off, QONNX.
+"""Export of a QAT checkpoint (quantize/qat/): QDQ ONNX for the emulation, the Vitis AI hand-off, QONNX.
 
 (a) QDQ ONNX, in amd-quark's XINT8 layout (QuantizeLinear/DequantizeLinear pairs, int8, scale
     2**-fix_point, zero point 0; weights and bias stored as int8 ``<name>_quantized`` initializers)
@@ -16,14 +16,15 @@
 (c) QONNX (Brevitas ``export_qonnx``; Quant nodes with bit widths) for FINN, for the low-bit
     variants (and INT8 when asked).
 """
+
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..runtime.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
-from ..runtime.io import write_bytes_atomic, write_json_atomic
+from ..core.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
+from ..core.io import write_bytes_atomic, write_json_atomic
 from .ptq import QuantizationError, check_dpu_quantization
 from .qat import ALL_CONVS, HEAD_OUTPUT, load_qat_model, shift_report
 
@@ -58,10 +59,10 @@ def param_name(tensor: str) -> Optional[str]:
 
 def integer_codes(values: np.ndarray, fix_point: int, bits: int = 8) -> np.ndarray:
     """clamp(round_half_away(v * 2**fp)) to ``bits`` signed bits, as int8: the DPU's weight/bias codes."""
-    from ..runtime.fixed_point import round_fixed
+    from ..core.fixed_point import round_fixed
 
     lo, hi = -(2 ** (bits - 1)), 2 ** (bits - 1) - 1
-    return np.clip(round_fixed(values.astype(np.float64) * 2.0 ** fix_point, "STD_ROUND"), lo, hi).astype(np.int8)
+    return np.clip(round_fixed(values.astype(np.float64) * 2.0**fix_point, "STD_ROUND"), lo, hi).astype(np.int8)
 
 
 def activation_range(model, tensor: str) -> Tuple[int, int]:
@@ -71,15 +72,15 @@ def activation_range(model, tensor: str) -> Tuple[int, int]:
     conv = {v: k for k, v in HEAD_OUTPUT.items()}.get(tensor, tensor.split(".")[0])
     bits = model.spec.bits[conv]
     signed = model.spec.dpu or tensor in HEAD_OUTPUT.values() or ".affine." in tensor
-    return (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1) if signed else (0, 2 ** bits - 1)
+    return (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1) if signed else (0, 2**bits - 1)
 
 
 def float_deployable(model):
     """DeployableSuperPoint with the QAT model's weights put on their int grids (float32)."""
     import torch
+    from torch import nn
 
     from ..models.deployable import DeployableSuperPoint
-    from torch import nn
 
     fps = model.fix_points()
     convs, affines = {}, {}
@@ -87,7 +88,7 @@ def float_deployable(model):
     def on_grid(tensor, values, bits):
         fp = fps[tensor]
         codes = integer_codes(values.detach().cpu().numpy(), fp, bits)
-        return torch.from_numpy(codes.astype(np.float32) * np.float32(2.0 ** -fp))
+        return torch.from_numpy(codes.astype(np.float32) * np.float32(2.0**-fp))
 
     for name in ALL_CONVS:
         q = model.convs[name]
@@ -99,13 +100,16 @@ def float_deployable(model):
         convs[name] = conv
         if name in model.affines:
             a = model.affines[name]
-            affines[name] = (on_grid(f"{name}.affine.weight", a.weight, bits).flatten(),
-                             on_grid(f"{name}.affine.bias", a.bias, 8))
+            affines[name] = (
+                on_grid(f"{name}.affine.weight", a.weight, bits).flatten(),
+                on_grid(f"{name}.affine.bias", a.bias, 8),
+            )
     return DeployableSuperPoint(convs, affines).float().eval()
 
 
 def execution_order(affines) -> List[Tuple[str, str]]:
-    """(DeployableSuperPoint module, QAT tensor prefix) of every conv in forward order, as the ONNX export lists them."""
+    """(DeployableSuperPoint module, QAT tensor prefix) of every conv in forward order, as the ONNX export lists
+    them."""
     from ..models.deployable import BACKBONE, HEADS
 
     order = []
@@ -178,7 +182,7 @@ def qdq_model(fp32_path, model):
     new_inits = []
 
     def qparams(base, fp):
-        scale = numpy_helper.from_array(np.array(2.0 ** -fp, np.float32), base + "_scale")
+        scale = numpy_helper.from_array(np.array(2.0**-fp, np.float32), base + "_scale")
         zero = numpy_helper.from_array(np.array(0, np.int8), base + "_zero_point")
         new_inits.extend([scale, zero])
         return scale.name, zero.name
@@ -202,8 +206,11 @@ def qdq_model(fp32_path, model):
             new_inits.append(quantized)
             scale, zero = qparams(name, fps[tensor])
             out = name + "_DequantizeLinear_Output"
-            weight_nodes.append(helper.make_node("DequantizeLinear", [quantized.name, scale, zero], [out],
-                                                 name=name + "_DequantizeLinear"))
+            weight_nodes.append(
+                helper.make_node(
+                    "DequantizeLinear", [quantized.name, scale, zero], [out], name=name + "_DequantizeLinear"
+                )
+            )
             node.input[slot] = out
 
     acts = _activation_tensors(graph, roles)
@@ -214,19 +221,28 @@ def qdq_model(fp32_path, model):
         source = onnx_name + "_QuantizeLinear_Input" if onnx_name in outputs else onnx_name
         base = onnx_name.strip("/").replace("/", "_") if onnx_name not in outputs else onnx_name
         scale, zero = qparams(base, fp)
-        q_out, dq_out = base + "_QuantizeLinear_Output", (onnx_name if onnx_name in outputs
-                                                          else base + "_DequantizeLinear_Output")
+        q_out, dq_out = (
+            base + "_QuantizeLinear_Output",
+            (onnx_name if onnx_name in outputs else base + "_DequantizeLinear_Output"),
+        )
         chain = []
         lo, hi = activation_range(model, tensor)
         if (lo, hi) != (-128, 127):  # a low-bit code range in the int8 container: clip on the grid, then quantise
-            bounds = [numpy_helper.from_array(np.array(v * 2.0 ** -fp, np.float32), f"{base}_clip_{k}")
-                      for k, v in (("lo", lo), ("hi", hi))]
+            bounds = [
+                numpy_helper.from_array(np.array(v * 2.0**-fp, np.float32), f"{base}_clip_{k}")
+                for k, v in (("lo", lo), ("hi", hi))
+            ]
             new_inits.extend(bounds)
-            chain.append(helper.make_node("Clip", [source, bounds[0].name, bounds[1].name], [base + "_clipped"],
-                                          name=base + "_Clip"))
+            chain.append(
+                helper.make_node(
+                    "Clip", [source, bounds[0].name, bounds[1].name], [base + "_clipped"], name=base + "_Clip"
+                )
+            )
             source = base + "_clipped"
-        chain += [helper.make_node("QuantizeLinear", [source, scale, zero], [q_out], name=base + "_QuantizeLinear"),
-                  helper.make_node("DequantizeLinear", [q_out, scale, zero], [dq_out], name=base + "_DequantizeLinear")]
+        chain += [
+            helper.make_node("QuantizeLinear", [source, scale, zero], [q_out], name=base + "_QuantizeLinear"),
+            helper.make_node("DequantizeLinear", [q_out, scale, zero], [dq_out], name=base + "_DequantizeLinear"),
+        ]
         chains[onnx_name] = chain
         if onnx_name not in outputs:
             rename[onnx_name] = dq_out
@@ -259,7 +275,7 @@ def _export_qonnx(model, path: Path, height: int, width: int) -> None:
 
     import torch
 
-    from ..runtime.errors import require
+    from ..core.errors import require
 
     require("onnxoptimizer", "host")
     from brevitas.export import export_qonnx
@@ -291,15 +307,23 @@ def vitis_handoff(model, out_dir: Path) -> Path:
     fps = model.fix_points()
     params = {param_name(t): fps[t] for t in fps if param_name(t)}
     activations = {t: fps[t] for t in fps if not param_name(t)}
-    write_json_atomic(out_dir / "fix_points.json", {
-        "bits": model.spec.text, "dpu": model.spec.dpu,
-        "rounding": {"weights": "half away from zero (std::round)", "bias": "half away from zero",
-                     "activations": "half up, floor(x + 0.5)"},
-        "parameters": params,
-        "activations": activations,
-        "activation_producers": {t: _producer(t) for t in activations},
-        "activation_order": _activation_order(model),
-        "shifts": shift_report(model)})
+    write_json_atomic(
+        out_dir / "fix_points.json",
+        {
+            "bits": model.spec.text,
+            "dpu": model.spec.dpu,
+            "rounding": {
+                "weights": "half away from zero (std::round)",
+                "bias": "half away from zero",
+                "activations": "half up, floor(x + 0.5)",
+            },
+            "parameters": params,
+            "activations": activations,
+            "activation_producers": {t: _producer(t) for t in activations},
+            "activation_order": _activation_order(model),
+            "shifts": shift_report(model),
+        },
+    )
     return out_dir
 
 
@@ -327,8 +351,9 @@ def _producer(tensor: str) -> str:
     return f"adds.{conv}" if ".affine." in tensor else f"relu after convs.{conv}"
 
 
-def export_qat(checkpoint, out_dir, height: int, width: int, weights=None, qonnx: Optional[bool] = None,
-               name: Optional[str] = None) -> QatExport:
+def export_qat(
+    checkpoint, out_dir, height: int, width: int, weights=None, qonnx: Optional[bool] = None, name: Optional[str] = None
+) -> QatExport:
     """Write (a) QDQ ONNX + FP32 reference, (b) the Vitis AI hand-off, (c) QONNX (low-bit by default)."""
     import os
     import tempfile
@@ -343,8 +368,10 @@ def export_qat(checkpoint, out_dir, height: int, width: int, weights=None, qonnx
     for row in shift_report(model) if model.spec.dpu else []:
         low, high = shift_bias_range(row["shift_cut"])
         if not (SHIFT_CUT_RANGE[0] <= row["shift_cut"] <= SHIFT_CUT_RANGE[1] and low <= row["shift_bias"] <= high):
-            raise QuantizationError(f"{row['conv']}: shift_cut {row['shift_cut']} / shift_bias {row['shift_bias']} "
-                                    f"outside the DPU's limits; the checkpoint was not trained by quantize/qat.py")
+            raise QuantizationError(
+                f"{row['conv']}: shift_cut {row['shift_cut']} / shift_bias {row['shift_bias']} "
+                f"outside the DPU's limits; the checkpoint was not trained by quantize/qat/"
+            )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = name or f"superpoint_qat_int{model.spec.text}_{height}x{width}"
@@ -365,22 +392,34 @@ def export_qat(checkpoint, out_dir, height: int, width: int, weights=None, qonnx
     if qonnx if qonnx is not None else not model.spec.dpu:
         qonnx_path = out_dir / f"{stem}.qonnx.onnx"
         _export_qonnx(model, qonnx_path, height, width)
-    report = QatExport(str(checkpoint), model.spec.text, [height, width], str(int8_path), str(fp32_path),
-                       str(vitis), str(qonnx_path) if qonnx_path else None, model.fix_points(),
-                       shift_report(model))
-    write_json_atomic(out_dir / f"{stem}.qat.json", {**report.to_dict(),
-                                                     "training": payload["state"].get("config", {}),
-                                                     "steps": payload["step"]})
+    report = QatExport(
+        str(checkpoint),
+        model.spec.text,
+        [height, width],
+        str(int8_path),
+        str(fp32_path),
+        str(vitis),
+        str(qonnx_path) if qonnx_path else None,
+        model.fix_points(),
+        shift_report(model),
+    )
+    write_json_atomic(
+        out_dir / f"{stem}.qat.json",
+        {**report.to_dict(), "training": payload["state"].get("config", {}), "steps": payload["step"]},
+    )
     return report
 
 
 def format_export(report: QatExport) -> str:
-    lines = [f"QDQ model (emulation, fidelity): {report.int8_model}",
-             f"FP32 reference: {report.fp32_model}",
-             f"Vitis AI hand-off: {report.vitis_dir}/deployable_qat.pth + fix_points.json"]
+    lines = [
+        f"QDQ model (emulation, fidelity): {report.int8_model}",
+        f"FP32 reference: {report.fp32_model}",
+        f"Vitis AI hand-off: {report.vitis_dir}/deployable_qat.pth + fix_points.json",
+    ]
     if report.qonnx_model:
         lines.append(f"QONNX (FINN): {report.qonnx_model}")
-    lines.append(f"{len(report.fix_points)} tensors at int{report.bits}; semi fix point {report.fix_points['semi']}, "
-                 f"desc {report.fix_points['desc']}")
+    lines.append(
+        f"{len(report.fix_points)} tensors at int{report.bits}; semi fix point {report.fix_points['semi']}, "
+        f"desc {report.fix_points['desc']}"
+    )
     return "\n".join(lines)
-

@@ -7,18 +7,33 @@ size would give with the same fix points (weights and biases are quantised indep
 calibration images; only activation fix points can differ), which the tests check bit for bit.
 The result is cached next to the source, tagged with the source's SHA-256.
 """
-import hashlib
+
 from pathlib import Path
 
-from ..runtime.errors import ConfigError, ModelError, require
-from ..runtime.io import PathLike, write_bytes_atomic
+from ..core.artifacts import sha256_of
+from ..core.contract import CELL
+from ..core.errors import ConfigError, ModelError, require
+from ..core.io import PathLike, write_bytes_atomic
 
-CELL = 8
 MIN_SIDE = 16
 SOURCE_KEY = "resized_from_sha256"
 # Ops whose result does not depend on the spatial size of their input (beyond its shape).
-SIZE_FREE_OPS = frozenset({"Conv", "Relu", "MaxPool", "QuantizeLinear", "DequantizeLinear", "Identity", "Add",
-                           "Mul", "Floor", "Clip", "Constant", "BatchNormalization"})
+SIZE_FREE_OPS = frozenset(
+    {
+        "Conv",
+        "Relu",
+        "MaxPool",
+        "QuantizeLinear",
+        "DequantizeLinear",
+        "Identity",
+        "Add",
+        "Mul",
+        "Floor",
+        "Clip",
+        "Constant",
+        "BatchNormalization",
+    }
+)
 
 
 def resized_path(path: PathLike, height: int, width: int) -> Path:
@@ -55,8 +70,10 @@ def resize_model(path: PathLike, height: int, width: int) -> Path:
     onnx = require("onnx", "host")
     path = Path(path)
     if height % CELL or width % CELL or height < MIN_SIDE or width < MIN_SIDE:
-        raise ConfigError(f"the input size {height}x{width} (HxW) must be multiples of {CELL}, at least "
-                          f"{MIN_SIDE}x{MIN_SIDE}; crop the frames first (runtime/preprocess.py does)")
+        raise ConfigError(
+            f"the input size {height}x{width} (HxW) must be multiples of {CELL}, at least "
+            f"{MIN_SIDE}x{MIN_SIDE}; crop the frames first (runtime/preprocess.py does)"
+        )
     if not path.is_file():
         raise ModelError(f"model {path} does not exist; create one with `superpoint-dpu quantize`")
     data = path.read_bytes()
@@ -67,15 +84,19 @@ def resize_model(path: PathLike, height: int, width: int) -> Path:
     graph = model.graph
     dims = [d.dim_value for d in graph.input[0].type.tensor_type.shape.dim] if len(graph.input) == 1 else []
     if len(dims) != 4 or dims[:2] != [1, 1] or len(graph.output) != 2:
-        raise ModelError(f"{path} is not a SuperPoint raw-head model (one input [1, 1, H, W], two outputs); "
-                         f"export one with `superpoint-dpu export` or `superpoint-dpu quantize`")
+        raise ModelError(
+            f"{path} is not a SuperPoint raw-head model (one input [1, 1, H, W], two outputs); "
+            f"export one with `superpoint-dpu export` or `superpoint-dpu quantize`"
+        )
     if (dims[2], dims[3]) == (height, width):
         return path
     other = sorted({n.op_type for n in graph.node} - SIZE_FREE_OPS)
     if other:
-        raise ModelError(f"{path} holds ops {other} whose behaviour may depend on the input size; it cannot be "
-                         f"re-targeted by rewriting shapes: quantise it again at {height}x{width}")
-    digest = hashlib.sha256(data).hexdigest()
+        raise ModelError(
+            f"{path} holds ops {other} whose behaviour may depend on the input size; it cannot be "
+            f"re-targeted by rewriting shapes: quantise it again at {height}x{width}"
+        )
+    digest = sha256_of(path)
     target = resized_path(path, height, width)
     if _cached(target, digest):
         return target

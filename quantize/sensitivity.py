@@ -6,13 +6,14 @@ DPU, weights and bias half away from zero), and the outputs are compared with
 FP32: SQNR of semi and desc, and the median cosine of the normalised coarse descriptors. The
 weak layers are the ones whose single quantisation already drops the outputs.
 """
+
 from dataclasses import asdict, dataclass
 from typing import Dict, Iterable, List, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from ..runtime.fixed_point import float2fix, fix2float
+from ..core.fixed_point import fix2float, float2fix
 from .ptq import QuantizedTensor
 
 
@@ -33,7 +34,7 @@ def sqnr_db(reference: np.ndarray, test: np.ndarray) -> float:
     """10 log10(sum ref^2 / sum (ref - test)^2); inf when equal."""
     ref = reference.astype(np.float64)
     noise = float(np.sum((ref - test.astype(np.float64)) ** 2))
-    signal = float(np.sum(ref ** 2))
+    signal = float(np.sum(ref**2))
     return float("inf") if noise == 0 else 10.0 * np.log10(max(signal, 1e-300) / noise)
 
 
@@ -66,7 +67,7 @@ def _with_one_quantized(model, tensor: QuantizedTensor):
     produced = {o for n in m.graph.node for o in n.output} | {i.name for i in m.graph.input}
     if tensor.name not in produced:
         return None
-    scale = numpy_helper.from_array(np.array(2.0 ** -tensor.fix_point, np.float32), tensor.name + "_sens_scale")
+    scale = numpy_helper.from_array(np.array(2.0**-tensor.fix_point, np.float32), tensor.name + "_sens_scale")
     zero = numpy_helper.from_array(np.array(0, np.int8), tensor.name + "_sens_zero")
     m.graph.initializer.extend([scale, zero])
     q_out, dq_out = tensor.name + "_sens_q", tensor.name + "_sens_dq"
@@ -77,8 +78,10 @@ def _with_one_quantized(model, tensor: QuantizedTensor):
     for out in m.graph.output:
         if out.name == tensor.name:
             return None
-    nodes = [helper.make_node("QuantizeLinear", [tensor.name, scale.name, zero.name], [q_out]),
-             helper.make_node("DequantizeLinear", [q_out, scale.name, zero.name], [dq_out])]
+    nodes = [
+        helper.make_node("QuantizeLinear", [tensor.name, scale.name, zero.name], [q_out]),
+        helper.make_node("DequantizeLinear", [q_out, scale.name, zero.name], [dq_out]),
+    ]
     # Insert right after the producer so the graph stays topologically sorted.
     position = next((k + 1 for k, n in enumerate(m.graph.node) if tensor.name in n.output), 0)
     for k, node in enumerate(nodes):
@@ -118,8 +121,9 @@ def _run(model_proto, images: np.ndarray):
     return [session.run(["semi", "desc"], {name: im[None, None]}) for im in images]
 
 
-def sensitivity_table(fp32_path, tensors: Sequence[QuantizedTensor], images: np.ndarray,
-                      progress: bool = True) -> List[Sensitivity]:
+def sensitivity_table(
+    fp32_path, tensors: Sequence[QuantizedTensor], images: np.ndarray, progress: bool = True
+) -> List[Sensitivity]:
     """One row per quantised tensor, on ``images`` [N, H, W]; sorted from most to least harmful."""
     import onnx
 
@@ -135,14 +139,24 @@ def sensitivity_table(fp32_path, tensors: Sequence[QuantizedTensor], images: np.
         semi = [sqnr_db(r[0], o[0]) for r, o in zip(reference, outputs)]
         desc = [sqnr_db(r[1], o[1]) for r, o in zip(reference, outputs)]
         cos = [coarse_cosine(r[1][0], o[1][0]) for r, o in zip(reference, outputs)]
-        rows.append(Sensitivity(tensor.name, tensor.kind, tensor.fix_point, float(np.mean(semi)),
-                                float(np.mean(desc)), float(np.mean(cos))))
+        rows.append(
+            Sensitivity(
+                tensor.name,
+                tensor.kind,
+                tensor.fix_point,
+                float(np.mean(semi)),
+                float(np.mean(desc)),
+                float(np.mean(cos)),
+            )
+        )
     return sorted(rows, key=lambda r: min(r.sqnr_semi_db, r.sqnr_desc_db))
 
 
 def format_table(rows: Iterable[Sensitivity], limit: int = 15) -> str:
     lines = [f"{'tensor':<44} {'kind':<10} {'fp':>3} {'semi dB':>8} {'desc dB':>8} {'desc cos':>8}"]
     for r in list(rows)[:limit]:
-        lines.append(f"{r.tensor[:44]:<44} {r.kind:<10} {r.fix_point:>3} {r.sqnr_semi_db:>8.1f} "
-                     f"{r.sqnr_desc_db:>8.1f} {r.desc_cosine:>8.3f}")
+        lines.append(
+            f"{r.tensor[:44]:<44} {r.kind:<10} {r.fix_point:>3} {r.sqnr_semi_db:>8.1f} "
+            f"{r.sqnr_desc_db:>8.1f} {r.desc_cosine:>8.3f}"
+        )
     return "\n".join(lines)

@@ -11,7 +11,8 @@ This is the path whose ``*_int.xmodel`` ``vai_c_xir`` compiles for the board (do
 * ``Inspector(<board fingerprint>).inspect(...)`` reports which ops would leave the DPU.
 
 The quantiser sees the deployable form (models/deployable.py: raw heads only, ending at semi and desc, every op a
-module of its exact torch class called once, as ``QatProcessor`` requires); the calibration set is the one of quantize/calibration.py, and the written xmodel is checked with the
+module of its exact torch class called once, as ``QatProcessor`` requires); the calibration set is the one of
+quantize/calibration.py, and the written xmodel is checked with the
 compile/ reader. ``pytorch_nndct`` is imported only inside the functions that use it.
 
 The Vitis AI 2.5 docker has Python 3.7 and PyTorch 1.10, where superpoint-dpu (Python >= 3.10) cannot be
@@ -19,6 +20,7 @@ installed, so this file also runs as a script from a checkout: ``python quantize
 checkout to the ``superpoint_dpu`` package (the layout pyproject.toml declares) and imports only 3.7-safe modules
 (tests/test_vitis.py checks every one it loads with vermin).
 """
+
 import argparse
 import contextlib
 import copy
@@ -37,8 +39,10 @@ if __name__ == "__main__" and not __package__:
         """Register the checkout at ``root`` as the ``superpoint_dpu`` package: its own folder first, then the
         checkout's top level, where models/, runtime/, quantize/, ... live as the pyproject.toml mapping says."""
         spec = importlib.util.spec_from_file_location(
-            "superpoint_dpu", str(root / "superpoint_dpu" / "__init__.py"),
-            submodule_search_locations=[str(root / "superpoint_dpu"), str(root)])
+            "superpoint_dpu",
+            str(root / "superpoint_dpu" / "__init__.py"),
+            submodule_search_locations=[str(root / "superpoint_dpu"), str(root)],
+        )
         module = importlib.util.module_from_spec(spec)
         sys.modules["superpoint_dpu"] = module
         spec.loader.exec_module(module)
@@ -47,7 +51,7 @@ if __name__ == "__main__" and not __package__:
     __package__ = "superpoint_dpu.quantize"
     importlib.import_module(__package__)
 
-from ..runtime.errors import ConfigError, MissingDependencyError, ModelError, SuperPointDpuError
+from ..core.errors import ConfigError, MissingDependencyError, ModelError, SuperPointDpuError
 
 DEFAULT_BOARD = "kv260"
 DEFAULT_VAI = "2.5"
@@ -100,29 +104,39 @@ def prepare(weights=None, equalization: bool = True, probe=None) -> Prepared:
     image = probe if probe is not None else probe_image(64, 80)
     diff = max_relative_difference(network, model, torch.from_numpy(image.astype("float32"))[None, None])
     if max(diff.values()) > MAX_RELATIVE_DIFFERENCE:
-        raise ModelError(f"the model for vai_q_pytorch differs from the loaded network (relative difference per head "
-                         f"{diff}, limit {MAX_RELATIVE_DIFFERENCE}); this is a bug in models/deployable.py or "
-                         "quantize/vitis.py, not in the weights")
-    return Prepared(model, network, {"path": info.path, "sha256": info.sha256, "layout": info.layout},
-                    equalization, diff)
+        raise ModelError(
+            f"the model for vai_q_pytorch differs from the loaded network (relative difference per head "
+            f"{diff}, limit {MAX_RELATIVE_DIFFERENCE}); this is a bug in models/deployable.py or "
+            "quantize/vitis.py, not in the weights"
+        )
+    return Prepared(
+        model, network, {"path": info.path, "sha256": info.sha256, "layout": info.layout}, equalization, diff
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # vai_q_pytorch
 
 
-def docker_instructions(images: str = "/path/to/calibration/images", size: Tuple[int, int] = (480, 640),
-                        weights: str = "build/weights.pth", out: str = "build/vitis", board: str = DEFAULT_BOARD,
-                        mode: str = "ptq") -> str:
+def docker_instructions(
+    images: str = "/path/to/calibration/images",
+    size: Tuple[int, int] = (480, 640),
+    weights: str = "build/weights.pth",
+    out: str = "build/vitis",
+    board: str = DEFAULT_BOARD,
+    mode: str = "ptq",
+) -> str:
     """Shell lines that quantise in the Vitis AI docker from the root of this checkout (docs/VITIS_DOCKER.md). The
     image's interactive shell becomes vitis-ai-user with the UID/GID passed in, so the results belong to you."""
-    return "\n".join([
-        f"  docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v \"$PWD\":/workspace -v {images}:/calib:ro "
-        f"-w /workspace xilinx/vitis-ai-cpu:{DEFAULT_VAI} bash",
-        "  conda activate vitis-ai-pytorch",
-        f"  python quantize/vitis.py {mode} --weights {weights} --images /calib --size {size[0]}x{size[1]} "
-        f"--board {board} --out {out}",
-    ])
+    return "\n".join(
+        [
+            f'  docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v "$PWD":/workspace -v {images}:/calib:ro '
+            f"-w /workspace xilinx/vitis-ai-cpu:{DEFAULT_VAI} bash",
+            "  conda activate vitis-ai-pytorch",
+            f"  python quantize/vitis.py {mode} --weights {weights} --images /calib --size {size[0]}x{size[1]} "
+            f"--board {board} --out {out}",
+        ]
+    )
 
 
 def import_nndct():
@@ -133,7 +147,8 @@ def import_nndct():
         raise VaiQuantizerNotFoundError(
             f"pytorch_nndct (vai_q_pytorch) cannot be imported ({exc}); it exists only inside the Vitis AI docker. "
             "From the root of this checkout run:\n" + docker_instructions() + "\n(docs/VITIS_DOCKER.md). On the PC "
-            "without the docker, `superpoint-dpu quantize` gives the equivalent INT8 ONNX model") from exc
+            "without the docker, `superpoint-dpu quantize` gives the equivalent INT8 ONNX model"
+        ) from exc
     return pytorch_nndct
 
 
@@ -168,9 +183,11 @@ def quantizer_api(torch_quantizer) -> Tuple[bool, str]:
     parameters = list(inspect.signature(torch_quantizer).parameters)
     missing = [p for p in _QUANTIZER_PARAMETERS if p not in parameters]
     if missing:
-        raise VitisQuantizeError("this pytorch_nndct's torch_quantizer takes ({}), without {}; superpoint-dpu "
-                                 "knows the Vitis AI 2.5 and 3.x signatures: use the xilinx/vitis-ai-cpu:{} "
-                                 "image".format(", ".join(parameters), ", ".join(missing), DEFAULT_VAI))
+        raise VitisQuantizeError(
+            "this pytorch_nndct's torch_quantizer takes ({}), without {}; superpoint-dpu "
+            "knows the Vitis AI 2.5 and 3.x signatures: use the xilinx/vitis-ai-cpu:{} "
+            "image".format(", ".join(parameters), ", ".join(missing), DEFAULT_VAI)
+        )
     if "target" in parameters:
         return True, "3.x (torch_quantizer takes target: the board's fingerprint is passed)"
     return False, "2.5 (torch_quantizer without target; the Inspector takes the fingerprint)"
@@ -183,8 +200,9 @@ def _vai_step(what: str):
     try:
         yield
     except SystemExit as exc:
-        raise VitisQuantizeError("vai_q_pytorch stopped during {} (exit code {}); its messages above say "
-                                 "why".format(what, exc.code)) from None
+        raise VitisQuantizeError(
+            "vai_q_pytorch stopped during {} (exit code {}); its messages above say why".format(what, exc.code)
+        ) from None
 
 
 def _device(device, notes: Optional[List[str]] = None):
@@ -198,8 +216,9 @@ def _device(device, notes: Optional[List[str]] = None):
         raise ConfigError(f"device {device!r} is not a torch device ({exc}); use 'cpu' or 'cuda'") from None
     if device.type == "cuda" and not (torch.cuda.is_available() and "CUDA_HOME" in os.environ):
         if notes is not None:
-            notes.append("CUDA is not available (or $CUDA_HOME is unset), so the CPU is used, as vai_q_pytorch "
-                         "does in that case")
+            notes.append(
+                "CUDA is not available (or $CUDA_HOME is unset), so the CPU is used, as vai_q_pytorch does in that case"
+            )
         device = torch.device("cpu")
     return device
 
@@ -225,8 +244,15 @@ def _calibrate_passes(model, images, device, progress: bool) -> None:
         _forward_all(model, images, device, progress, "vai_q_pytorch calibration")
 
 
-def inspect_model(model, example, target: str, output_dir, device="cpu", image_format: Optional[str] = None,
-                  board: str = DEFAULT_BOARD) -> Path:
+def inspect_model(
+    model,
+    example,
+    target: str,
+    output_dir,
+    device="cpu",
+    image_format: Optional[str] = None,
+    board: str = DEFAULT_BOARD,
+) -> Path:
     """Run vai_q_pytorch's Inspector for ``target`` on ``model``; returns its report,
     ``output_dir/inspect_<DPU name>.txt``."""
     if image_format not in (None, "svg", "png"):
@@ -261,8 +287,10 @@ def _exported(output_dir: Path, model, before) -> Path:
     after = _xmodel_stat(path)
     if after is None or after == before:
         what = "did not write" if after is None else "did not rewrite"
-        raise VitisQuantizeError(f"vai_q_pytorch's export_xmodel {what} {path}; its messages above say why (it "
-                                 "logs errors instead of raising them, e.g. no forward pass in quant_mode 'test')")
+        raise VitisQuantizeError(
+            f"vai_q_pytorch's export_xmodel {what} {path}; its messages above say why (it "
+            "logs errors instead of raising them, e.g. no forward pass in quant_mode 'test')"
+        )
     return path
 
 
@@ -273,12 +301,20 @@ def _quantizer(quant_mode: str, model, example, output_dir: Path, device, target
     passes_target, _ = quantizer_api(torch_quantizer)
     extra = {"target": target} if passes_target else {}
     with _vai_step(f"torch_quantizer('{quant_mode}')"):
-        return torch_quantizer(quant_mode, model, (example,), output_dir=str(output_dir), bitwidth=8, device=device,
-                               **extra)
+        return torch_quantizer(
+            quant_mode, model, (example,), output_dir=str(output_dir), bitwidth=8, device=device, **extra
+        )
 
 
-def calibrate(prepared: Prepared, calibration, output_dir, target: str, device="cpu", fast_finetune: bool = False,
-              progress: bool = True) -> Path:
+def calibrate(
+    prepared: Prepared,
+    calibration,
+    output_dir,
+    target: str,
+    device="cpu",
+    fast_finetune: bool = False,
+    progress: bool = True,
+) -> Path:
     """The calib pass: forward passes over the calibration set, then export_quant_config; returns its file."""
     import_nndct()
     device = _device(device)
@@ -289,8 +325,9 @@ def calibrate(prepared: Prepared, calibration, output_dir, target: str, device="
     quant_model = quantizer.quant_model
     with _vai_step("the calib pass"):
         if fast_finetune:
-            quantizer.fast_finetune(_forward_all, (quant_model, calibration.images, device, progress,
-                                                   "vai_q_pytorch fast finetune"))
+            quantizer.fast_finetune(
+                _forward_all, (quant_model, calibration.images, device, progress, "vai_q_pytorch fast finetune")
+            )
         _calibrate_passes(quant_model, calibration.images, device, progress)
         quantizer.export_quant_config()
     config = output_dir / QUANT_INFO
@@ -306,24 +343,28 @@ def _check_fast_finetuned(output_dir: Path) -> None:
 
     fix = "run the calib step again with --fast-finetune and the same --out"
     if not (output_dir / FT_PARAM).is_file():
-        raise VitisQuantizeError(f"{output_dir / FT_PARAM} does not exist, and the test pass with --fast-finetune "
-                                 f"loads it: {fix}")
+        raise VitisQuantizeError(
+            f"{output_dir / FT_PARAM} does not exist, and the test pass with --fast-finetune loads it: {fix}"
+        )
     try:
         info = json.loads((output_dir / QUANT_INFO).read_text())
     except (OSError, ValueError) as exc:
         raise VitisQuantizeError(f"{output_dir / QUANT_INFO} cannot be read ({exc}): {fix}") from None
     if not (isinstance(info, dict) and info.get("fast_finetuned") is True):
-        raise VitisQuantizeError(f"{output_dir / QUANT_INFO} does not say fast_finetuned: the calib pass ran without "
-                                 f"fast finetune; {fix}, or run the test step without --fast-finetune")
+        raise VitisQuantizeError(
+            f"{output_dir / QUANT_INFO} does not say fast_finetuned: the calib pass ran without "
+            f"fast finetune; {fix}, or run the test step without --fast-finetune"
+        )
 
 
-def export(prepared: Prepared, calibration, output_dir, target: str, device="cpu",
-           fast_finetune: bool = False) -> Path:
+def export(prepared: Prepared, calibration, output_dir, target: str, device="cpu", fast_finetune: bool = False) -> Path:
     """The test pass: reads the calib pass's quant_info.json, one forward pass (batch 1), export_xmodel."""
     output_dir = Path(output_dir)
     if not (output_dir / QUANT_INFO).is_file():
-        raise VitisQuantizeError(f"{output_dir / QUANT_INFO} does not exist: the test pass needs the calib pass's "
-                                 "result; run the calib step first with the same --out")
+        raise VitisQuantizeError(
+            f"{output_dir / QUANT_INFO} does not exist: the test pass needs the calib pass's "
+            "result; run the calib step first with the same --out"
+        )
     if fast_finetune:
         _check_fast_finetuned(output_dir)
     import_nndct()
@@ -350,8 +391,9 @@ def export(prepared: Prepared, calibration, output_dir, target: str, device="cpu
 TrainHook = Callable[[object, object, object], object]  # (trainable model, float teacher, CalibrationSet) -> trained
 
 
-def distill(student, teacher, images, epochs: int = 1, lr: float = 1e-5, device="cpu", seed: int = 0,
-            progress: bool = True) -> List[float]:
+def distill(
+    student, teacher, images, epochs: int = 1, lr: float = 1e-5, device="cpu", seed: int = 0, progress: bool = True
+) -> List[float]:
     """Train ``student`` to reproduce the float ``teacher``'s heads on ``images`` (label-free QAT): per image, the
     mean squared error of semi and of desc, each divided by the teacher's variance of that head. Mean loss per
     epoch."""
@@ -369,8 +411,9 @@ def distill(student, teacher, images, epochs: int = 1, lr: float = 1e-5, device=
     losses = []
     for epoch in range(epochs):
         total = 0.0
-        for index in tqdm(rng.permutation(len(images)), desc=f"QAT epoch {epoch + 1}/{epochs}", unit="img",
-                          disable=not progress):
+        for index in tqdm(
+            rng.permutation(len(images)), desc=f"QAT epoch {epoch + 1}/{epochs}", unit="img", disable=not progress
+        ):
             x = _batch(images, int(index), device)
             with torch.no_grad():
                 targets = teacher(x)
@@ -393,8 +436,16 @@ def _qat_processor(prepared: Prepared, calibration, device):
         return model, nndct.QatProcessor(model, _batch(calibration.images, 0, device), bitwidth=8, device=device)
 
 
-def qat_train(prepared: Prepared, calibration, output_dir, train: Optional[TrainHook] = None, epochs: int = 1,
-              lr: float = 1e-5, device="cpu", progress: bool = True) -> List[float]:
+def qat_train(
+    prepared: Prepared,
+    calibration,
+    output_dir,
+    train: Optional[TrainHook] = None,
+    epochs: int = 1,
+    lr: float = 1e-5,
+    device="cpu",
+    progress: bool = True,
+) -> List[float]:
     """The train step: trainable_model, ``train(trainable, teacher, calibration)`` (default: distill), and
     to_deployable, which writes ``deployable.pth``; returns the default hook's mean loss per epoch (else [])."""
     device = _device(device)
@@ -420,8 +471,10 @@ def qat_deploy(prepared: Prepared, calibration, output_dir, device="cpu") -> Pat
 
     output_dir = Path(output_dir)
     if not (output_dir / DEPLOYABLE).is_file():
-        raise VitisQuantizeError(f"{output_dir / DEPLOYABLE} does not exist: the deploy step needs the train "
-                                 "step's result; run the train step first with the same --out")
+        raise VitisQuantizeError(
+            f"{output_dir / DEPLOYABLE} does not exist: the deploy step needs the train "
+            "step's result; run the train step first with the same --out"
+        )
     model, processor = _qat_processor(prepared, calibration, _device(device))
     before = _xmodel_stat(output_dir / f"{type(model).__name__}_int.xmodel")
     with _vai_step("the QAT deploy step"):
@@ -486,7 +539,8 @@ def _vai_c():
         raise MissingDependencyError(
             f"the xmodel reader needs the protobuf Python package, which cannot be imported here ({exc}); install "
             "it with `python -m pip install protobuf`, or check the written *_int.xmodel on the PC with "
-            "`superpoint-dpu inspect`") from exc
+            "`superpoint-dpu inspect`"
+        ) from exc
     return vai_c
 
 
@@ -500,8 +554,13 @@ def summarise_xmodel(path) -> Dict[str, object]:
             fixes = [model.ops[u].output.fix_point for u in users[op.name] if model.ops[u].type == "fix"]
             inputs.append({"name": op.name, "shape": list(op.output.shape), "fix_point": fixes[0] if fixes else None})
     outputs = [{"name": t.name, "shape": list(t.shape), "fix_point": t.fix_point} for t in model.graph_outputs]
-    return {"graph": model.graph_name, "ops": len(model.ops),
-            "fix_ops": sum(op.type == "fix" for op in model.ops.values()), "inputs": inputs, "outputs": outputs}
+    return {
+        "graph": model.graph_name,
+        "ops": len(model.ops),
+        "fix_ops": sum(op.type == "fix" for op in model.ops.values()),
+        "inputs": inputs,
+        "outputs": outputs,
+    }
 
 
 def _check_size(height: int, width: int) -> None:
@@ -510,11 +569,28 @@ def _check_size(height: int, width: int) -> None:
     check_size(height, width)
 
 
-def run(mode: str, images: Sequence, height: int, width: int, output_dir, weights=None, board: str = DEFAULT_BOARD,
-        vai: str = DEFAULT_VAI, num_images: Optional[int] = None, seed: int = 0, exclude: Sequence = (),
-        step: str = "all", fast_finetune: bool = False, inspect: bool = True, image_format: Optional[str] = None,
-        epochs: int = 1, lr: float = 1e-5, equalization: bool = True, device="cpu",
-        progress: bool = True) -> VitisReport:
+def run(
+    mode: str,
+    images: Sequence,
+    height: int,
+    width: int,
+    output_dir,
+    weights=None,
+    board: str = DEFAULT_BOARD,
+    vai: str = DEFAULT_VAI,
+    num_images: Optional[int] = None,
+    seed: int = 0,
+    exclude: Sequence = (),
+    step: str = "all",
+    fast_finetune: bool = False,
+    inspect: bool = True,
+    image_format: Optional[str] = None,
+    epochs: int = 1,
+    lr: float = 1e-5,
+    equalization: bool = True,
+    device="cpu",
+    progress: bool = True,
+) -> VitisReport:
     """Quantise the deployable form of ``weights`` with vai_q_pytorch (``mode`` "ptq" or "qat") on the calibration
     images, check the written ``*_int.xmodel`` and write the report (REPORT, atomically) next to it.
 
@@ -522,7 +598,7 @@ def run(mode: str, images: Sequence, height: int, width: int, output_dir, weight
     step in this process. The command line runs each step in a process of its own, as Xilinx's examples do;
     the steps of one run share ``output_dir``, and the report lists every step done there.
     """
-    from ..runtime.io import write_json_atomic
+    from ..core.io import write_json_atomic
     from .calibration import load_calibration_set
 
     if mode not in STEPS:
@@ -537,47 +613,68 @@ def run(mode: str, images: Sequence, height: int, width: int, output_dir, weight
     notes: List[str] = []
     torch_device = _device(device, notes)
     _, api = quantizer_api(nndct.apis.torch_quantizer)
-    calibration = load_calibration_set(images, height, width, num_images=num_images, seed=seed, exclude=exclude,
-                                       progress=progress)
+    calibration = load_calibration_set(
+        images, height, width, num_images=num_images, seed=seed, exclude=exclude, progress=progress
+    )
     prepared = prepare(weights, equalization, probe=calibration.images[0])
     earlier = _earlier_steps(output_dir, mode) if step not in ("all", "inspect") else {}
-    report = VitisReport(mode, str(output_dir), height, width, board, vai, target, prepared.weights, equalization,
-                         prepared.max_relative_difference, calibration.paths, calibration.skipped,
-                         [s for s in earlier.get("steps", []) if s not in steps],
-                         fast_finetune=fast_finetune or bool(earlier.get("fast_finetune")),
-                         qat_losses=list(earlier.get("qat_losses", [])), inspect_report=earlier.get("inspect_report"),
-                         quantizer_api=api, device=torch_device.type, notes=notes)
+    report = VitisReport(
+        mode,
+        str(output_dir),
+        height,
+        width,
+        board,
+        vai,
+        target,
+        prepared.weights,
+        equalization,
+        prepared.max_relative_difference,
+        calibration.paths,
+        calibration.skipped,
+        [s for s in earlier.get("steps", []) if s not in steps],
+        fast_finetune=fast_finetune or bool(earlier.get("fast_finetune")),
+        qat_losses=list(earlier.get("qat_losses", [])),
+        inspect_report=earlier.get("inspect_report"),
+        quantizer_api=api,
+        device=torch_device.type,
+        notes=notes,
+    )
     xmodel = None
     for name in steps:
         if name == "inspect":
             example = _batch(calibration.images, 0, torch_device)
-            report.inspect_report = str(inspect_model(prepared.model, example, target, output_dir / "inspect",
-                                                      torch_device, image_format, board))
+            report.inspect_report = str(
+                inspect_model(
+                    prepared.model, example, target, output_dir / "inspect", torch_device, image_format, board
+                )
+            )
         elif name == "calib":
             calibrate(prepared, calibration, output_dir, target, torch_device, fast_finetune, progress)
         elif name == "test":
             xmodel = export(prepared, calibration, output_dir, target, torch_device, fast_finetune)
         elif name == "train":
-            report.qat_losses = qat_train(prepared, calibration, output_dir, epochs=epochs, lr=lr,
-                                          device=torch_device, progress=progress)
+            report.qat_losses = qat_train(
+                prepared, calibration, output_dir, epochs=epochs, lr=lr, device=torch_device, progress=progress
+            )
         else:
             xmodel = qat_deploy(prepared, calibration, output_dir, torch_device)
         report.steps.append(name)
     if xmodel is not None:
         report.xmodel = str(xmodel)
         report.xmodel_summary = summarise_xmodel(xmodel)
-        report.compile_command = _vai_c().compile_command(xmodel, board, vai, output_dir / "compiled",
-                                                          COMPILED_NAME)
+        report.compile_command = _vai_c().compile_command(xmodel, board, vai, output_dir / "compiled", COMPILED_NAME)
     write_json_atomic(output_dir / REPORT, report.to_dict())
     return report
 
 
 def format_report(report: VitisReport) -> str:
     """A few lines for the terminal: what was written and what to run next."""
-    lines = [f"vai_q_pytorch {report.mode.upper()} ({', '.join(report.steps)}) of SuperPoint {report.height}x"
-             f"{report.width} for {report.board} (Vitis AI {report.vitis_ai}, target {report.target}) on "
-             f"{len(report.calibration_images)} calibration images"
-             + (f", {len(report.skipped_images)} skipped" if report.skipped_images else "")]
+    lines = [
+        f"vai_q_pytorch {report.mode.upper()} ({', '.join(report.steps)}) of SuperPoint {report.height}x"
+        f"{report.width} for {report.board} (Vitis AI {report.vitis_ai}, target {report.target}) on "
+        f"{len(report.calibration_images)} calibration images"
+        + (f", {len(report.skipped_images)} skipped" if report.skipped_images else "")
+    ]
     lines += [f"note: {note}" for note in report.notes]
     if report.inspect_report:
         lines.append(f"Inspector report: {report.inspect_report}")
@@ -611,11 +708,14 @@ def _size(text: str) -> Tuple[int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="vitis.py", description="Quantise SuperPoint with vai_q_pytorch inside the Vitis AI docker "
-                                     "(docs/VITIS_DOCKER.md)")
+        prog="vitis.py",
+        description="Quantise SuperPoint with vai_q_pytorch inside the Vitis AI docker (docs/VITIS_DOCKER.md)",
+    )
     sub = parser.add_subparsers(dest="mode", required=True)
-    for mode, text in (("ptq", "post-training quantisation (calib pass, test pass, export_xmodel)"),
-                       ("qat", "quantisation-aware training with QatProcessor (distillation from the float model)")):
+    for mode, text in (
+        ("ptq", "post-training quantisation (calib pass, test pass, export_xmodel)"),
+        ("qat", "quantisation-aware training with QatProcessor (distillation from the float model)"),
+    ):
         p = sub.add_parser(mode, help=text)
         p.add_argument("--images", nargs="+", required=True, help="calibration image folder(s), searched recursively")
         p.add_argument("--size", type=_size, required=True, help="network input HEIGHTxWIDTH, e.g. 480x640")
@@ -630,9 +730,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--no-equalization", action="store_true", help="skip the deployable form's equalisation")
         p.add_argument("--no-inspect", action="store_true", help="do not run the Inspector first")
         p.add_argument("--image-format", choices=("svg", "png"), help="also draw the Inspector's graph")
-        p.add_argument("--step", choices=("all",) + STEPS[mode], default="all",
-                       help=f"one step ({', '.join(STEPS[mode])}, in that order, with the same --out), or all of "
-                            "them, each in a process of its own (default: all)")
+        p.add_argument(
+            "--step",
+            choices=("all",) + STEPS[mode],
+            default="all",
+            help=f"one step ({', '.join(STEPS[mode])}, in that order, with the same --out), or all of "
+            "them, each in a process of its own (default: all)",
+        )
         if mode == "ptq":
             p.add_argument("--fast-finetune", action="store_true", help="AdaQuant fast finetune in the calib pass")
         else:
@@ -658,8 +762,11 @@ def _run_steps(args, argv: List[str]) -> int:
         print(f"== {args.mode} step {step} (a process of its own) ==", flush=True)
         code = subprocess.call(_step_command(argv, step))
         if code != 0:
-            print(f"vitis.py: error: the {step} step failed (exit code {code}); its messages are above. Fix that "
-                  f"and run it again with --step {step}, then the steps after it", file=sys.stderr)
+            print(
+                f"vitis.py: error: the {step} step failed (exit code {code}); its messages are above. Fix that "
+                f"and run it again with --step {step}, then the steps after it",
+                file=sys.stderr,
+            )
             return code
     return 0
 
@@ -673,11 +780,27 @@ def main(argv: Optional[List[str]] = None) -> int:
             board_target(args.board, args.vai)
             import_nndct()
             return _run_steps(args, argv)
-        report = run(args.mode, args.images, args.size[0], args.size[1], args.out, weights=args.weights,
-                     board=args.board, vai=args.vai, num_images=args.num_images, seed=args.seed, exclude=args.exclude,
-                     step=args.step, fast_finetune=getattr(args, "fast_finetune", False),
-                     inspect=not args.no_inspect, image_format=args.image_format, epochs=getattr(args, "epochs", 1),
-                     lr=getattr(args, "lr", 1e-5), equalization=not args.no_equalization, device=args.device)
+        report = run(
+            args.mode,
+            args.images,
+            args.size[0],
+            args.size[1],
+            args.out,
+            weights=args.weights,
+            board=args.board,
+            vai=args.vai,
+            num_images=args.num_images,
+            seed=args.seed,
+            exclude=args.exclude,
+            step=args.step,
+            fast_finetune=getattr(args, "fast_finetune", False),
+            inspect=not args.no_inspect,
+            image_format=args.image_format,
+            epochs=getattr(args, "epochs", 1),
+            lr=getattr(args, "lr", 1e-5),
+            equalization=not args.no_equalization,
+            device=args.device,
+        )
     except SuperPointDpuError as exc:
         print(f"vitis.py: error: {exc}", file=sys.stderr)
         return 2

@@ -3,14 +3,15 @@
 Imports numpy and OpenCV only; backends import their heavy dependency inside functions.
 Names are resolved lazily (PEP 562) so importing one submodule does not import the rest.
 """
-from .lazy import lazy_getattr
+
+from ..core.lazy import lazy_getattr
 
 _API = {
     "SuperPoint": "pipeline",
     "Features": "pipeline",
-    "TensorInfo": "tensors",
+    "TensorInfo": ".core.tensors",
     "preprocess": "preprocess",
-    "read_image": "io",
+    "read_image": ".core.io",
 }
 __all__ = sorted(_API)
 

@@ -1,37 +1,52 @@
-"""Backends: run the network and return its raw heads in the NHWC backend contract.
+"""Backends: run the network and return its raw heads in the NHWC backend contract (core/contract.py).
 
-A backend has ``input`` (a TensorInfo), ``outputs`` ({"semi": TensorInfo, "desc": TensorInfo}),
-``fixed_size`` ((H, W) or None when any multiple of 8 works) and ``run(x) -> {"semi", "desc"}``
-with x NHWC [1, H, W, 1]. Float backends take float32 in [0, 1]; int8 backends (the DPU and
-its emulation) take the image quantised with the input fix point. The post-processing never
-needs to know which backend produced the tensors.
+Float backends take float32 in [0, 1]; int8 backends (the DPU and its emulation) take the image quantised with
+the input fix point. The post-processing never needs to know which backend produced the tensors.
 
 torch and onnxruntime are imported inside the functions that need them.
 """
-import hashlib
+
 from pathlib import Path
-from typing import Dict, Optional, Tuple
+from typing import Dict, Optional, Protocol, Tuple, runtime_checkable
 
 import numpy as np
 
-from .errors import BackendError, ModelError, require
-from .tensors import TensorInfo, nchw_to_nhwc
+from ..core.contract import BACKENDS, CELL, DESC_CHANNELS, SEMI_CHANNELS, SoftmaxRecipe
+from ..core.errors import BackendError, ModelError, require
+from ..core.tensors import TensorInfo, nchw_to_nhwc
 
-SEMI_CHANNELS, DESC_CHANNELS = 65, 256
-BACKENDS = ("torch", "onnx", "int8", "dpu")
+
+@runtime_checkable
+class Backend(Protocol):
+    """What the pipeline needs of a backend.
+
+    ``input``: NHWC [1, H, W, 1] float32 in [0, 1], or int8 with its fix point. ``outputs``: {"semi", "desc"}
+    TensorInfo. ``fixed_size``: (H, W), or None when any multiple of 8 works. ``softmax``: the model's own softmax
+    on the ``semi`` codes (placement ps-int8), or None where the model has none. ``run(x)``: the raw heads.
+    """
+
+    name: str
+    input: TensorInfo
+    outputs: Dict[str, TensorInfo]
+    fixed_size: Optional[Tuple[int, int]]
+    softmax: Optional[SoftmaxRecipe]
+
+    def run(self, x: np.ndarray) -> Dict[str, np.ndarray]: ...
 
 
 def _float_outputs() -> Dict[str, TensorInfo]:
-    return {"semi": TensorInfo("semi", (1, -1, -1, SEMI_CHANNELS), "float32"),
-            "desc": TensorInfo("desc", (1, -1, -1, DESC_CHANNELS), "float32")}
+    return {
+        "semi": TensorInfo("semi", (1, -1, -1, SEMI_CHANNELS), "float32"),
+        "desc": TensorInfo("desc", (1, -1, -1, DESC_CHANNELS), "float32"),
+    }
 
 
 def check_input(x: np.ndarray, info: TensorInfo, fixed_size: Optional[Tuple[int, int]]) -> None:
     """BackendError unless x is NHWC [1, H, W, 1] of the backend's dtype (and size, if fixed)."""
     if x.dtype != np.dtype(info.dtype) or x.ndim != 4 or x.shape[0] != 1 or x.shape[3] != 1:
         raise BackendError(f"input must be {info.dtype} NHWC [1, H, W, 1], got {x.dtype} {x.shape}")
-    if x.shape[1] % 8 or x.shape[2] % 8:
-        raise BackendError(f"input height and width must be multiples of 8, got {x.shape[1]}x{x.shape[2]}")
+    if x.shape[1] % CELL or x.shape[2] % CELL:
+        raise BackendError(f"input height and width must be multiples of {CELL}, got {x.shape[1]}x{x.shape[2]}")
     if fixed_size is not None and tuple(x.shape[1:3]) != tuple(fixed_size):
         raise BackendError(f"this model takes {fixed_size[0]}x{fixed_size[1]} (HxW), got {x.shape[1]}x{x.shape[2]}")
 
@@ -41,6 +56,7 @@ class TorchBackend:
 
     name = "torch"
     fixed_size = None
+    softmax = None
 
     def __init__(self, weights=None, network=None, device: str = "cpu"):
         torch = require("torch", "host")
@@ -85,18 +101,22 @@ def describe_onnx_model(session, path) -> Tuple[Tuple[int, int], Dict[str, str]]
     shape = list(inputs[0].shape) if len(inputs) == 1 else []
     if len(shape) != 4 or shape[:2] != [1, 1] or not all(isinstance(d, int) for d in shape):
         got = [(i.name, i.shape) for i in inputs]
-        raise ModelError(f"{path} is not a SuperPoint raw-head model: expected one input [1, 1, H, W] with "
-                         f"fixed H, W, got {got}; export one with `superpoint-dpu export`")
+        raise ModelError(
+            f"{path} is not a SuperPoint raw-head model: expected one input [1, 1, H, W] with "
+            f"fixed H, W, got {got}; export one with `superpoint-dpu export`"
+        )
     height, width = shape[2], shape[3]
     roles = {}
     for out in outputs:
         s = list(out.shape)
-        if len(s) == 4 and s[2:] == [height // 8, width // 8] and s[1] in (SEMI_CHANNELS, DESC_CHANNELS):
+        if len(s) == 4 and s[2:] == [height // CELL, width // CELL] and s[1] in (SEMI_CHANNELS, DESC_CHANNELS):
             roles["semi" if s[1] == SEMI_CHANNELS else "desc"] = out.name
     if len(outputs) != 2 or len(roles) != 2:
         got = [(o.name, o.shape) for o in outputs]
-        raise ModelError(f"{path} is not a SuperPoint raw-head model: expected two outputs with 65 and 256 "
-                         f"channels at {height // 8}x{width // 8}, got {got}")
+        raise ModelError(
+            f"{path} is not a SuperPoint raw-head model: expected two outputs with 65 and 256 "
+            f"channels at {height // CELL}x{width // CELL}, got {got}"
+        )
     return (height, width), roles
 
 
@@ -108,6 +128,7 @@ class OnnxBackend:
     """
 
     name = "onnx"
+    softmax = None
 
     def __init__(self, model=None, weights=None, threads: Optional[int] = None):
         self.threads = threads
@@ -128,8 +149,12 @@ class OnnxBackend:
     def _session_for(self, size: Tuple[int, int]):
         if size not in self._sessions:
             if self.fixed_size is not None:
-                raise BackendError(f"{self.model_path} takes {self.fixed_size[0]}x{self.fixed_size[1]} (HxW), "
-                                   f"got {size[0]}x{size[1]}; export a model of that size")
+                raise BackendError(
+                    f"{self.model_path} takes {self.fixed_size[0]}x{self.fixed_size[1]} (HxW), "
+                    f"got {size[0]}x{size[1]}; export a model of that size"
+                )
+            from ..models.export import cached_onnx_export
+
             path = cached_onnx_export(self._weights, *size)
             session = onnx_session(path, self.threads)
             self._sessions[size] = (session, describe_onnx_model(session, path)[1])
@@ -144,24 +169,9 @@ class OnnxBackend:
         return {"semi": nchw_to_nhwc(semi), "desc": nchw_to_nhwc(desc)}
 
 
-def cached_onnx_export(weights, height: int, width: int) -> Path:
-    """An FP32 ONNX export of ``weights`` at HxW in the cache folder (made on first use)."""
-    from ..models.export import export_onnx
-    from ..models.weights import cache_dir, load_superpoint, resolve_weights, sha256_of
-
-    path, _ = resolve_weights(weights)
-    digest = hashlib.sha256(sha256_of(path).encode()).hexdigest()[:16]
-    target = cache_dir() / "onnx" / f"superpoint-{digest}-{height}x{width}.onnx"
-    if not target.is_file():
-        network, info = load_superpoint(path)
-        export_onnx(network, target, height, width, metadata={"weights_sha256": info.sha256})
-    return target
-
-
-def make_backend(name: str, weights=None, model=None, softmax_in_model: bool = False):
+def make_backend(name: str, weights=None, model=None):
     """A backend by name: "torch" (weights), "onnx" (model file, or weights exported on demand),
-    "int8" (the INT8 QDQ model in the DPU emulation) or "dpu" (a compiled xmodel on the board's DPU);
-    ``softmax_in_model`` for placement dpu."""
+    "int8" (the INT8 QDQ model in the DPU emulation) or "dpu" (a compiled xmodel on the board's DPU)."""
     if name == "torch":
         if model is not None:
             raise BackendError("--model is for the onnx and int8 backends; the torch backend takes --weights")
@@ -170,15 +180,18 @@ def make_backend(name: str, weights=None, model=None, softmax_in_model: bool = F
         return OnnxBackend(model=model, weights=weights)
     if name == "int8":
         if model is None:
-            raise BackendError("the int8 backend needs --model MODEL_int8.onnx (make one with `superpoint-dpu quantize`)")
+            raise BackendError(
+                "the int8 backend needs --model MODEL_int8.onnx (make one with `superpoint-dpu quantize`)"
+            )
         from .emulation import EmulationBackend
 
-        return EmulationBackend(model, softmax_in_model=softmax_in_model)
+        return EmulationBackend(model)
     if name == "dpu":
         if model is None:
-            raise BackendError("the dpu backend needs --model MODEL.xmodel, compiled for this board "
-                               "(`superpoint-dpu compile`)")
+            raise BackendError(
+                "the dpu backend needs --model MODEL.xmodel, compiled for this board (`superpoint-dpu compile`)"
+            )
         from .dpu import DpuBackend
 
-        return DpuBackend(model, softmax_in_model=softmax_in_model)
+        return DpuBackend(model)
     raise BackendError(f"unknown backend {name!r}; choose one of {BACKENDS}")

@@ -5,14 +5,15 @@ The notebooks and the board scripts call ``choose_backend`` so that the same cel
 
 Board-side module: numpy only at import; the backends import what they need.
 """
+
 import importlib.util
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import Callable, List, Optional, Tuple, Union
 
-from .errors import ConfigError, SuperPointDpuError
-from .io import PathLike
+from ..core.errors import ConfigError, SuperPointDpuError
+from ..core.pathlike import PathLike
 
 XMODEL_ENV = "SUPERPOINT_DPU_XMODEL"  # the compiled xmodel on the board
 INT8_ENV = "SUPERPOINT_DPU_INT8"  # an INT8 QDQ model for the emulation
@@ -48,37 +49,55 @@ def board_present() -> Tuple[bool, str]:
         return False, f"pynq_dpu is installed but no supported board was detected ({exc})"
 
 
-def choose_backend(xmodel: Optional[PathLike] = None, int8_model: Optional[PathLike] = None,
-                   softmax_in_model: bool = True, size: Tuple[int, int] = (480, 640), weights=None,
-                   threads: int = 1) -> BackendChoice:
+def choose_backend(
+    xmodel: Optional[PathLike] = None,
+    int8_model: Union[None, PathLike, Callable[..., PathLike]] = None,
+    size: Tuple[int, int] = (480, 640),
+    weights=None,
+    threads: int = 1,
+) -> BackendChoice:
     """The DPU backend on a board (``xmodel``, else $SUPERPOINT_DPU_XMODEL, else ./superpoint_kv260.xmodel), else
-    the INT8 emulation (``int8_model``, else $SUPERPOINT_DPU_INT8, else the cached model of ``weights`` at
-    ``size``, quantised once on the bundled frames). On the board every pre-check of DpuBackend applies."""
+    the INT8 emulation of ``int8_model`` given as a path, else of $SUPERPOINT_DPU_INT8, else of the path that
+    ``int8_model`` given as a function ``(weights, height, width) -> path`` returns on a PC (e.g.
+    ``superpoint_dpu.quantize.ptq.cached_int8_model``: the default
+    recipe, quantised once and cached). On the board every pre-check of DpuBackend applies."""
     on_board, what = board_present()
     if on_board:
         from .dpu import DpuBackend
 
         path = Path(xmodel or os.environ.get(XMODEL_ENV) or DEFAULT_XMODEL)
         if not path.is_file():
-            raise ConfigError(f"on the {what} the DPU backend needs the compiled xmodel, and {path} does not exist: "
-                              f"copy the xmodel compiled for {what} there, or set ${XMODEL_ENV}")
-        backend = DpuBackend(path, board=what, threads=threads, softmax_in_model=softmax_in_model)
-        return BackendChoice(backend, "dpu", f"backend: DPU on the {what} ({path.name}), through pynq_dpu",
-                             list(backend.notes))
+            raise ConfigError(
+                f"on the {what} the DPU backend needs the compiled xmodel, and {path} does not exist: "
+                f"copy the xmodel compiled for {what} there, or set ${XMODEL_ENV}"
+            )
+        backend = DpuBackend(path, board=what, threads=threads)
+        return BackendChoice(
+            backend, "dpu", f"backend: DPU on the {what} ({path.name}), through pynq_dpu", list(backend.notes)
+        )
     from .emulation import EmulationBackend
 
-    model = int8_model or os.environ.get(INT8_ENV)
+    model = int8_model if int8_model is not None and not callable(int8_model) else None
+    model = model or os.environ.get(INT8_ENV) or int8_model
     if model is None:
+        raise ConfigError(
+            f"not on a board ({what}) and no INT8 model for the emulation: set ${INT8_ENV}, or pass "
+            "int8_model= a QDQ model made by `superpoint-dpu quantize` (or "
+            "superpoint_dpu.quantize.ptq.cached_int8_model, which makes one)"
+        )
+    if callable(model):
         try:
-            from ..evaluation.demo import cached_int8_model
-
-            model = cached_int8_model(weights, *size)
+            model = model(weights, *size)
         except SuperPointDpuError as exc:
             raise ConfigError(f"not on a board ({what}) and no INT8 model for the emulation: {exc}") from exc
-    backend = EmulationBackend(model, softmax_in_model=softmax_in_model)
+    backend = EmulationBackend(model)
     h, w = backend.fixed_size
-    return BackendChoice(backend, "int8", f"backend: INT8 DPU emulation in onnxruntime ({Path(model).name}, "
-                         f"{h}x{w}), because {what}; the same code uses the DPU on a board")
+    return BackendChoice(
+        backend,
+        "int8",
+        f"backend: INT8 DPU emulation in onnxruntime ({Path(model).name}, "
+        f"{h}x{w}), because {what}; the same code uses the DPU on a board",
+    )
 
 
 def comparison_backends(choice: BackendChoice, weights=None) -> Tuple[dict, List[str]]:
@@ -87,8 +106,9 @@ def comparison_backends(choice: BackendChoice, weights=None) -> Tuple[dict, List
     label = "INT8 DPU" if choice.kind == "dpu" else "INT8 emulation"
     backends, notes = {label: choice.backend}, []
     if importlib.util.find_spec("torch") is None:
-        notes.append("FP32 skipped: PyTorch is not installed here (on the board it never is); run this on a PC "
-                     "for the FP32 rows")
+        notes.append(
+            "FP32 skipped: PyTorch is not installed here (on the board it never is); run this on a PC for the FP32 rows"
+        )
         return backends, notes
     from .backends import TorchBackend
 

@@ -4,9 +4,11 @@ Cell m covers pixels 8m ... 8m+7 with centre 8m + 3.5, so pixel x sits at coarse
 (x - 3.5) / 8; coordinates are clamped to the map. Only the four neighbours of each point are
 normalised, not the whole dense map (same result, less work).
 """
+
 import numpy as np
 
-CELL = 8
+from ..core.contract import CELL
+
 _EPS = 1e-12
 
 

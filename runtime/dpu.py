@@ -11,12 +11,13 @@ truncates without saturation. Outputs come in tensor-name order, so semi and des
 A VART runner keeps a raw pointer into its xir.Graph, so the backend holds the Graph of its runners for as long
 as it lives (``overlay.graph`` is replaced by the next ``load_model``). ``threads`` creates one runner per thread:
 the edge runner's ``execute_async`` is synchronous and releases the GIL, and two calls on one runner abort, so
-each runner serves one call at a time. For softmax placement ``dpu``, the trailing CPU subgraph of a model-zoo style
+each runner serves one call at a time. For softmax placement ``ps-int8``, the trailing CPU subgraph of a model-zoo style
 xmodel (fix2float -> softmax -> float2fix) is run on the PS exactly as its attributes say, because pynq_dpu drops
 CPU subgraphs; ``notes`` says what ran where.
 
 Board-side module: numpy at import; pynq_dpu, vart and xir are imported inside the functions that use them.
 """
+
 import queue
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,35 +25,19 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .backends import DESC_CHANNELS, SEMI_CHANNELS, check_input
-from .errors import BackendError, XModelError, require
-from .fixed_point import cpu_softmax, fix2float
-from .io import PathLike
-from .tensors import TensorInfo
+from ..core.contract import DESC_CHANNELS, SEMI_CHANNELS
+from ..core.errors import BackendError, XModelError, require
+from ..core.fixed_point import SOFTMAX_FIX_POINT, ModelSoftmax
+from ..core.pathlike import PathLike
+from ..core.tensors import TensorInfo
+from .backends import check_input
 
 _PASS_THROUGH = {"fix2float", "download", "identity", "reshape", "reshape-fix"}
 
 
-@dataclass(frozen=True)
-class SoftmaxOnPs:
-    """The softmax that placement ``dpu`` runs on the PS: input fix point, output fix point (None: float32
-    probabilities, as a softmax without float2fix gives), rounding, and where the recipe came from."""
-
-    fix_point_in: int
-    fix_point_out: Optional[int]
-    round_mode: str
-    source: str
-
-    def __call__(self, semi: np.ndarray) -> np.ndarray:
-        if self.fix_point_out is not None:
-            return cpu_softmax(semi, self.fix_point_in, self.fix_point_out, self.round_mode)
-        logits = fix2float(semi, self.fix_point_in)
-        logits -= logits.max(axis=-1, keepdims=True)
-        e = np.exp(logits)
-        return e / e.sum(axis=-1, keepdims=True)
-
-
-def softmax_recipe(xmodel, semi_name: str, semi_fix_point: int, default_fix_point: int = 7) -> SoftmaxOnPs:
+def softmax_recipe(
+    xmodel, semi_name: str, semi_fix_point: int, default_fix_point: int = SOFTMAX_FIX_POINT
+) -> ModelSoftmax:
     """What the xmodel's CPU subgraph does after the DPU's semi output, or the model-zoo recipe when it has none.
 
     Follows the softmax op's input back through conversions to a DPU output (which must be semi), and takes the
@@ -61,30 +46,42 @@ def softmax_recipe(xmodel, semi_name: str, semi_fix_point: int, default_fix_poin
     softmaxes = [s for s in xmodel.by_device("CPU") for n in s.all_ops if xmodel.ops[n].type == "softmax"]
     ops = [xmodel.ops[n] for s in softmaxes for n in s.all_ops if xmodel.ops[n].type == "softmax"]
     if not ops:
-        return SoftmaxOnPs(semi_fix_point, default_fix_point, "DPU_ROUND",
-                           f"the xmodel has no softmax; the model-zoo recipe fix2float -> softmax -> float2fix "
-                           f"(fix point {default_fix_point}) runs on the PS")
+        return ModelSoftmax(
+            semi_fix_point,
+            default_fix_point,
+            "DPU_ROUND",
+            f"the xmodel has no softmax; the model-zoo recipe fix2float -> softmax -> float2fix "
+            f"(fix point {default_fix_point}) runs on the PS",
+        )
     if len(ops) > 1:
         raise XModelError(f"{xmodel.path.name} has {len(ops)} softmax ops in CPU subgraphs; SuperPoint has one")
     op = ops[0]
     axis = op.attrs.get("axis", -1)
     if axis not in (-1, 3):
-        raise XModelError(f"{xmodel.path.name}: softmax {op.name!r} runs over axis {axis}; SuperPoint's runs over "
-                          "the 65 channels (axis -1 of the NHWC tensor)")
+        raise XModelError(
+            f"{xmodel.path.name}: softmax {op.name!r} runs over axis {axis}; SuperPoint's runs over "
+            "the 65 channels (axis -1 of the NHWC tensor)"
+        )
     source = op.input_ops[0] if op.input_ops else ""
     while source in xmodel.ops and xmodel.ops[source].type in _PASS_THROUGH and xmodel.ops[source].input_ops:
         if xmodel.ops[source].output.name == semi_name:
             break
         source = xmodel.ops[source].input_ops[0]
     if source not in xmodel.ops or xmodel.ops[source].output.name != semi_name:
-        raise XModelError(f"{xmodel.path.name}: softmax {op.name!r} does not take the DPU's semi output "
-                          f"{semi_name!r} (it traces back to {source!r}); cannot run it on the PS")
+        raise XModelError(
+            f"{xmodel.path.name}: softmax {op.name!r} does not take the DPU's semi output "
+            f"{semi_name!r} (it traces back to {source!r}); cannot run it on the PS"
+        )
     users = [xmodel.ops[u] for u in xmodel.consumers().get(op.name, [])]
     fixers = [u for u in users if u.type in ("float2fix", "fix")]
     where = f"CPU subgraph {softmaxes[0].name!r}"
     if not fixers:
-        return SoftmaxOnPs(semi_fix_point, None, "DPU_ROUND",
-                           f"the xmodel's {where} (fix2float -> softmax, float32 out) runs on the PS")
+        return ModelSoftmax(
+            semi_fix_point,
+            None,
+            "DPU_ROUND",
+            f"the xmodel's {where} (fix2float -> softmax, float32 out) runs on the PS",
+        )
     fixer = fixers[0]
     fix_point = fixer.attrs.get("fix_point", fixer.output.fix_point)
     if not isinstance(fix_point, int):
@@ -92,9 +89,13 @@ def softmax_recipe(xmodel, semi_name: str, semi_fix_point: int, default_fix_poin
     mode = str(fixer.attrs.get("round_mode", "DPU_ROUND"))
     if mode not in ("DPU_ROUND", "STD_ROUND", "PY3_ROUND"):
         raise XModelError(f"{xmodel.path.name}: {fixer.type} {fixer.name!r} rounds with unknown mode {mode!r}")
-    return SoftmaxOnPs(semi_fix_point, fix_point, mode,
-                       f"the xmodel's {where} (fix2float -> softmax -> {fixer.type} fix point {fix_point}, "
-                       f"{mode}) runs on the PS, as its attributes say; pynq_dpu would have ignored it")
+    return ModelSoftmax(
+        semi_fix_point,
+        fix_point,
+        mode,
+        f"the xmodel's {where} (fix2float -> softmax -> {fixer.type} fix point {fix_point}, "
+        f"{mode}) runs on the PS, as its attributes say; pynq_dpu would have ignored it",
+    )
 
 
 def check_deployable(path: PathLike, board: Optional[str] = None, vitis_ai: Optional[str] = None):
@@ -106,15 +107,19 @@ def check_deployable(path: PathLike, board: Optional[str] = None, vitis_ai: Opti
 
     path = Path(path)
     if path.suffix != ".xmodel":
-        raise XModelError(f"{path} does not end in .xmodel: pynq_dpu's load_model takes only compiled .xmodel "
-                          "files (compile the *_int.xmodel with `superpoint-dpu compile`)")
+        raise XModelError(
+            f"{path} does not end in .xmodel: pynq_dpu's load_model takes only compiled .xmodel "
+            "files (compile the *_int.xmodel with `superpoint-dpu compile`)"
+        )
     spec = get_board(board) if board else detect_board()
     xmodel = read_xmodel(path)
     verdict = deployment_verdict(xmodel, spec.name, vitis_ai)
     if not verdict.ok:
         problems = "\n".join(f"  - {p}" for p in verdict.problems)
-        raise XModelError(f"{path.name} would not run as SuperPoint on the {spec.title} overlay (Vitis AI "
-                          f"{verdict.overlay_vitis_ai}); refused before VART sees it:\n{problems}")
+        raise XModelError(
+            f"{path.name} would not run as SuperPoint on the {spec.title} overlay (Vitis AI "
+            f"{verdict.overlay_vitis_ai}); refused before VART sees it:\n{problems}"
+        )
     return xmodel, verdict
 
 
@@ -133,8 +138,10 @@ def _fix_point(tensor, role: str) -> int:
     has = getattr(tensor, "has_attr", None)
     fix_point = tensor.get_attr("fix_point") if has is not None and has("fix_point") else None
     if not isinstance(fix_point, int):
-        raise BackendError(f"VART tensor {tensor.name!r} ({role}) has no fix_point attribute; the xmodel was not "
-                           "compiled by vai_c_xir for a DPU (compile the *_int.xmodel with `superpoint-dpu compile`)")
+        raise BackendError(
+            f"VART tensor {tensor.name!r} ({role}) has no fix_point attribute; the xmodel was not "
+            "compiled by vai_c_xir for a DPU (compile the *_int.xmodel with `superpoint-dpu compile`)"
+        )
     return fix_point
 
 
@@ -157,8 +164,15 @@ class DpuBackend:
 
     name = "dpu"
 
-    def __init__(self, model: PathLike, overlay=None, board: Optional[str] = None, threads: int = 1,
-                 softmax_in_model: bool = False, vitis_ai: Optional[str] = None, bitstream: Optional[PathLike] = None):
+    def __init__(
+        self,
+        model: PathLike,
+        overlay=None,
+        board: Optional[str] = None,
+        threads: int = 1,
+        vitis_ai: Optional[str] = None,
+        bitstream: Optional[PathLike] = None,
+    ):
         if not isinstance(threads, int) or threads < 1:
             raise BackendError(f"threads must be a positive integer (one runner each), got {threads!r}")
         self.model_path = Path(model)
@@ -175,8 +189,10 @@ class DpuBackend:
         try:
             overlay.load_model(str(self.model_path))
         except AssertionError as exc:
-            raise BackendError(f"pynq_dpu refused {self.model_path.name} (it asserts exactly one DPU subgraph): "
-                               f"{exc or 'AssertionError'}") from exc
+            raise BackendError(
+                f"pynq_dpu refused {self.model_path.name} (it asserts exactly one DPU subgraph): "
+                f"{exc or 'AssertionError'}"
+            ) from exc
         except (RuntimeError, OSError, ValueError) as exc:
             raise BackendError(f"pynq_dpu could not load {self.model_path.name}: {exc}") from exc
         self.overlay = overlay
@@ -194,16 +210,19 @@ class DpuBackend:
         self.threads = threads
         self.input, self.outputs = self._describe(runners[0])
         self.fixed_size = tuple(self.input.shape[1:3])
-        self.notes.insert(0, f"{self.model_path.name}: one DPU subgraph, fingerprint checked against the "
-                             f"{self.board} overlay; {threads} runner(s)")
-        self.softmax_in_model = softmax_in_model
-        self._softmax = None
-        if softmax_in_model:
-            semi = self.outputs["semi"]
-            self._softmax = softmax_recipe(xmodel, verdict.semi.name, semi.fix_point)
-            prob_dtype = "float32" if self._softmax.fix_point_out is None else "int8"
-            self.outputs["prob"] = TensorInfo("prob", semi.shape, prob_dtype, self._softmax.fix_point_out)
-            self.notes.append("softmax placement dpu: " + self._softmax.source)
+        self.notes.insert(
+            0,
+            f"{self.model_path.name}: one DPU subgraph, fingerprint checked against the "
+            f"{self.board} overlay; {threads} runner(s)",
+        )
+        try:
+            self.softmax: Optional[ModelSoftmax] = softmax_recipe(
+                xmodel, verdict.semi.name, self.outputs["semi"].fix_point
+            )
+            self.notes.append("softmax placement ps-int8: " + self.softmax.source)
+        except XModelError as exc:
+            self.softmax = None
+            self.notes.append(f"softmax placement ps-int8 is not available: {exc}")
 
     @staticmethod
     def _tensor_info(tensor, role: str) -> TensorInfo:
@@ -218,16 +237,20 @@ class DpuBackend:
             channels = int(t.dims[-1])
             role = {SEMI_CHANNELS: "semi", DESC_CHANNELS: "desc"}.get(channels)
             if role is None or role in roles:
-                raise BackendError(f"cannot tell the DPU outputs apart by channel count: "
-                                   f"{[(o.name, list(o.dims)) for o in outs]}; expected 65 (semi) and 256 (desc)")
+                raise BackendError(
+                    f"cannot tell the DPU outputs apart by channel count: "
+                    f"{[(o.name, list(o.dims)) for o in outs]}; expected 65 (semi) and 256 (desc)"
+                )
             roles.append(role)
         expected = {"input": verdict.input, "semi": verdict.semi, "desc": verdict.desc}
         for role, tensor in [("input", ins[0])] + list(zip(roles, outs)):
             want = expected[role]
             fix_point = _fix_point(tensor, role)
             if list(tensor.dims) != list(want.shape) or fix_point != want.fix_point:
-                raise BackendError(f"VART's {role} tensor {tensor.name!r} is {list(tensor.dims)} fix_point "
-                                   f"{fix_point}, but the xmodel says {list(want.shape)} fix_point {want.fix_point}")
+                raise BackendError(
+                    f"VART's {role} tensor {tensor.name!r} is {list(tensor.dims)} fix_point "
+                    f"{fix_point}, but the xmodel says {list(want.shape)} fix_point {want.fix_point}"
+                )
         inputs = [np.zeros(tuple(ins[0].dims), np.int8, order="C")]
         outputs = [np.zeros(tuple(t.dims), np.int8, order="C") for t in outs]
         return _Slot(runner, inputs, outputs, roles)
@@ -235,11 +258,13 @@ class DpuBackend:
     def _describe(self, runner) -> Tuple[TensorInfo, Dict[str, TensorInfo]]:
         ins, outs = runner.get_input_tensors(), runner.get_output_tensors()
         by_role = {("semi" if int(t.dims[-1]) == SEMI_CHANNELS else "desc"): t for t in outs}
-        return (self._tensor_info(ins[0], "input"),
-                {role: self._tensor_info(by_role[role], role) for role in ("semi", "desc")})
+        return (
+            self._tensor_info(ins[0], "input"),
+            {role: self._tensor_info(by_role[role], role) for role in ("semi", "desc")},
+        )
 
     def run(self, x: np.ndarray) -> Dict[str, np.ndarray]:
-        """{"semi", "desc"[, "prob"]} int8 NHWC for the int8 image x [1, H, W, 1]; safe to call from threads."""
+        """{"semi", "desc"} int8 NHWC for the int8 image x [1, H, W, 1]; safe to call from threads."""
         check_input(x, self.input, self.fixed_size)
         slot = self._slots.get()
         try:
@@ -251,6 +276,4 @@ class DpuBackend:
             out = {role: buf.copy() for role, buf in zip(slot.roles, slot.outputs)}
         finally:
             self._slots.put(slot)
-        if self._softmax is not None:
-            out["prob"] = self._softmax(out["semi"])
         return out

@@ -2,34 +2,36 @@
 
 Input: one int8 NHWC [1, H, W, 1] tensor with its fix point (the runtime quantises the image
 itself, half up, saturated). Outputs: int8 NHWC ``semi`` [1, H/8, W/8, 65] and ``desc``
-[1, H/8, W/8, 256] with their fix points, told apart by channel count; with ``softmax_in_model``
-also ``prob`` (the model-zoo CPU subgraph fix2float -> softmax -> float2fix, fix point 7).
+[1, H/8, W/8, 256] with their fix points, told apart by channel count. Its ``softmax`` is the model-zoo CPU
+subgraph fix2float -> softmax -> float2fix (fix point 7) that a compiled xmodel carries, for placement ps-int8.
 
 Inside, onnxruntime computes in float on the int8 grid: the int8 input is dequantised exactly
 (q * 2**-fp), the model's own QuantizeLinear re-quantises it without change, and the outputs
 (already on their grids) are re-quantised exactly to int8. Where this differs from the DPU
 (rounding of ties inside the graph, float32 accumulation) is documented in docs/EMULATION.md.
 """
+
 import math
 from pathlib import Path
 from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from .backends import DESC_CHANNELS, SEMI_CHANNELS, check_input
-from .errors import BackendError, ModelError, require
-from .fixed_point import cpu_softmax, fix2float
-from .tensors import TensorInfo, nchw_to_nhwc
-
-PROB_FIX_POINT = 7
+from ..core.contract import DESC_CHANNELS, SEMI_CHANNELS
+from ..core.errors import BackendError, ModelError, require
+from ..core.fixed_point import SOFTMAX_FIX_POINT, ModelSoftmax, fix2float
+from ..core.tensors import TensorInfo, nchw_to_nhwc
+from .backends import check_input
 
 
 def fix_point_of(scale: float, what: str) -> int:
     """fp with scale == 2**-fp exactly; ModelError if the scale is not a power of two."""
     fp = -math.log2(scale) if scale > 0 else float("nan")
     if not math.isfinite(fp) or fp != round(fp) or 2.0 ** -round(fp) != scale:
-        raise ModelError(f"{what}: scale {scale!r} is not a power of two; the DPU needs 2**-fix_point scales "
-                         f"(quantise with the XINT8 configuration)")
+        raise ModelError(
+            f"{what}: scale {scale!r} is not a power of two; the DPU needs 2**-fix_point scales "
+            f"(quantise with the XINT8 configuration)"
+        )
     return int(round(fp))
 
 
@@ -39,8 +41,11 @@ def qdq_io_fix_points(model) -> Tuple[int, Dict[str, int]]:
 
     graph = model.graph
     inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
-    consts = {n.output[0]: numpy_helper.to_array(n.attribute[0].t) for n in graph.node
-              if n.op_type == "Constant" and n.attribute}
+    consts = {
+        n.output[0]: numpy_helper.to_array(n.attribute[0].t)
+        for n in graph.node
+        if n.op_type == "Constant" and n.attribute
+    }
     values = {**inits, **consts}
 
     def scale_and_zero(node) -> Tuple[float, int]:
@@ -56,8 +61,10 @@ def qdq_io_fix_points(model) -> Tuple[int, Dict[str, int]]:
     quant_types = ("QuantizeLinear",)
     first = [n for n in graph.node if n.op_type in quant_types and n.input[0] == input_name]
     if not first:
-        raise ModelError("the model's input is not quantised (no QuantizeLinear on it): this is not an INT8 "
-                         "QDQ model; create one with `superpoint-dpu quantize`")
+        raise ModelError(
+            "the model's input is not quantised (no QuantizeLinear on it): this is not an INT8 "
+            "QDQ model; create one with `superpoint-dpu quantize`"
+        )
     fp_in = fix_point_of(scale_and_zero(first[0])[0], f"input {input_name}")
     outputs = {}
     producers = {o: n for n in graph.node for o in n.output}
@@ -104,12 +111,13 @@ def with_dpu_rounding(model):
         base = node.output[0] + "_dpu"
         out = base + "_out"
         chain = [
-            helper.make_node("Mul", [node.input[0], const(base + "_up", 2.0 ** fp)], [base + "_scaled"]),
+            helper.make_node("Mul", [node.input[0], const(base + "_up", 2.0**fp)], [base + "_scaled"]),
             helper.make_node("Add", [base + "_scaled", const(base + "_half", 0.5)], [base + "_shifted"]),
             helper.make_node("Floor", [base + "_shifted"], [base + "_floor"]),
-            helper.make_node("Clip", [base + "_floor", const(base + "_lo", -128.0), const(base + "_hi", 127.0)],
-                             [base + "_codes"]),
-            helper.make_node("Mul", [base + "_codes", const(base + "_down", 2.0 ** -fp)], [out]),
+            helper.make_node(
+                "Clip", [base + "_floor", const(base + "_lo", -128.0), const(base + "_hi", 127.0)], [base + "_codes"]
+            ),
+            helper.make_node("Mul", [base + "_codes", const(base + "_down", 2.0**-fp)], [out]),
         ]
         new_nodes.append((node, chain))
         for u in users:
@@ -142,10 +150,9 @@ class EmulationBackend:
 
     name = "int8"
 
-    def __init__(self, model, threads: Optional[int] = None, softmax_in_model: bool = False,
-                 prob_fix_point: int = PROB_FIX_POINT, rounding: str = "dpu"):
+    def __init__(self, model, threads: Optional[int] = None, rounding: str = "dpu"):
         onnx = require("onnx", "host")
-        from .backends import onnx_session, describe_onnx_model
+        from .backends import describe_onnx_model, onnx_session
 
         if rounding not in ("dpu", "onnxruntime"):
             raise BackendError(f"rounding must be 'dpu' or 'onnxruntime', got {rounding!r}")
@@ -169,19 +176,22 @@ class EmulationBackend:
             "semi": TensorInfo(roles["semi"], (1, hc, wc, SEMI_CHANNELS), "int8", fp_out[roles["semi"]]),
             "desc": TensorInfo(roles["desc"], (1, hc, wc, DESC_CHANNELS), "int8", fp_out[roles["desc"]]),
         }
-        self.softmax_in_model = softmax_in_model
-        if softmax_in_model:
-            self.outputs["prob"] = TensorInfo("prob", (1, hc, wc, SEMI_CHANNELS), "int8", prob_fix_point)
+        self.softmax = ModelSoftmax(
+            self.outputs["semi"].fix_point,
+            SOFTMAX_FIX_POINT,
+            "DPU_ROUND",
+            f"the model-zoo recipe fix2float -> softmax -> float2fix (fix point {SOFTMAX_FIX_POINT}), on the PS",
+        )
 
     def run(self, x: np.ndarray) -> Dict[str, np.ndarray]:
         check_input(x, self.input, self.fixed_size)
         real = fix2float(x, self.input.fix_point).reshape(1, 1, x.shape[1], x.shape[2])
         names = [self._roles["semi"], self._roles["desc"]]
         semi, desc = self._session.run(names, {self._input_name: real})
-        out = {"semi": to_int8(nchw_to_nhwc(semi), self.outputs["semi"]),
-               "desc": to_int8(nchw_to_nhwc(desc), self.outputs["desc"])}
-        if self.softmax_in_model:
-            out["prob"] = cpu_softmax(out["semi"], self.outputs["semi"].fix_point, self.outputs["prob"].fix_point)
+        out = {
+            "semi": to_int8(nchw_to_nhwc(semi), self.outputs["semi"]),
+            "desc": to_int8(nchw_to_nhwc(desc), self.outputs["desc"]),
+        }
         return out
 
 
@@ -197,9 +207,11 @@ def _session_from_proto(model, threads: Optional[int]):
 
 def to_int8(values: np.ndarray, info: TensorInfo) -> np.ndarray:
     """Exact int8 codes of dequantised values that lie on the 2**-fp grid (BackendError if not)."""
-    q = values.astype(np.float64) * 2.0 ** info.fix_point
+    q = values.astype(np.float64) * 2.0**info.fix_point
     codes = np.rint(q)
     if np.abs(q - codes).max(initial=0.0) > 1e-3 or codes.min(initial=0) < -128 or codes.max(initial=0) > 127:
-        raise BackendError(f"output {info.name} is not on the int8 grid of fix point {info.fix_point}: "
-                           f"the model is not a DPU-style QDQ model")
+        raise BackendError(
+            f"output {info.name} is not on the int8 grid of fix point {info.fix_point}: "
+            f"the model is not a DPU-style QDQ model"
+        )
     return codes.astype(np.int8)

@@ -9,6 +9,7 @@ the newly kept is removed. The first rounds use max filters over the whole image
 candidates are left, the same tests gather their squares directly; the last handful is
 finished by the greedy loop itself. Every round keeps or removes exactly what greedy would.
 """
+
 import cv2
 import numpy as np
 

@@ -3,15 +3,20 @@
 The same object runs on a PC (torch, onnxruntime, INT8 emulation) and on the board (DPU);
 only the backend differs. Keypoints come back in the caller's pixel frame.
 """
+
+import dataclasses
 import time
 from dataclasses import dataclass, field, replace
-from typing import Dict, Iterable, Iterator, Optional, Tuple, Union
+from typing import Dict, Iterable, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
-from .errors import ImageError
-from .io import PathLike
-from .postprocess import PostprocessConfig, postprocess
+from ..core.contract import DESC_CHANNELS, PLACEMENTS, PostprocessConfig, placement_name
+from ..core.errors import ConfigError, ImageError
+from ..core.pathlike import PathLike
+from .auto import AutoPlacement
+from .backends import Backend
+from .postprocess import postprocess
 from .preprocess import Preprocessed, float_input, preprocess, quantize_input
 from .streaming import DEFAULT_QUEUE_SIZE, pipelined
 
@@ -61,21 +66,49 @@ class Prepared:
 class SuperPoint:
     """Detect SuperPoint keypoints and descriptors with any backend.
 
-    ``backend`` is a backend object or a name ("torch", "onnx"); ``weights`` and ``model``
-    select the weights file and the ONNX model for named backends.
+    ``backend`` is a backend object (runtime/backends.py's ``Backend``) or a name ("torch", "onnx", "int8", "dpu");
+    ``weights`` and ``model`` select the weights file and the model file for named backends. ``config`` holds the
+    detection parameters and the softmax placement; keyword ``options`` (softmax, threshold, nms_radius, border,
+    max_keypoints) override its fields. Placement ``auto`` chooses per stream (runtime/auto.py); ``notes`` says
+    what the backend and the choice did.
     """
 
-    def __init__(self, backend: Union[str, object] = "torch", weights: Optional[PathLike] = None,
-                 model: Optional[PathLike] = None, softmax: str = "ps", threshold: float = 0.015,
-                 nms_radius: int = 4, border: int = 4, max_keypoints: Optional[int] = 1000,
-                 descriptors: bool = True):
-        self.config = PostprocessConfig(softmax, threshold, nms_radius, border, max_keypoints)
+    def __init__(
+        self,
+        backend: Union[str, Backend] = "torch",
+        weights: Optional[PathLike] = None,
+        model: Optional[PathLike] = None,
+        config: Optional[PostprocessConfig] = None,
+        descriptors: bool = True,
+        **options,
+    ):
+        fields = {f.name for f in dataclasses.fields(PostprocessConfig)}
+        unknown = sorted(set(options) - fields)
+        if unknown:
+            raise ConfigError(f"unknown SuperPoint option(s) {unknown}; the detection options are {sorted(fields)}")
+        self.config = replace(config or PostprocessConfig(), **options)
         if isinstance(backend, str):
             from .backends import make_backend
 
-            backend = make_backend(backend, weights=weights, model=model, softmax_in_model=softmax == "dpu")
+            backend = make_backend(backend, weights=weights, model=model)
+        if not isinstance(backend, Backend):
+            missing = [
+                a for a in ("name", "input", "outputs", "fixed_size", "softmax", "run") if not hasattr(backend, a)
+            ]
+            raise ConfigError(
+                f"{type(backend).__name__} is not a backend: it lacks {missing} "
+                "(the Backend protocol, runtime/backends.py)"
+            )
         self.backend = backend
         self.descriptors = descriptors
+        available = tuple(p for p in PLACEMENTS if p != "ps-int8" or backend.softmax is not None)
+        self.auto = AutoPlacement(available) if self.config.softmax == "auto" else None
+
+    @property
+    def notes(self) -> List[str]:
+        """What the backend says about itself, and what placement ``auto`` chose and why."""
+        notes = list(getattr(self.backend, "notes", []))
+        return notes + ([self.auto.reason] if self.auto is not None and self.auto.reason else [])
 
     def encode(self, image: np.ndarray) -> np.ndarray:
         """The backend input for a preprocessed [H, W] image: float32, or int8 with its fix point."""
@@ -86,14 +119,15 @@ class SuperPoint:
 
     def detect(self, image: Union[np.ndarray, PathLike]) -> Features:
         """Features of one image (array: grey/BGR/BGRA, uint8/uint16/float in [0, 1]; or a path)."""
-        return self.detect_placements(image, (self.config.softmax,))[self.config.softmax]
+        return self.report(self.run_backend(image))
 
     def detect_placements(self, image: Union[np.ndarray, PathLike], placements) -> Dict[str, Features]:
         """Features for several softmax placements from one backend run: {placement: Features}."""
         return self.finish(self.run_backend(image), placements)
 
-    def stream(self, frames: Iterable[Union[np.ndarray, PathLike]],
-               queue_size: int = DEFAULT_QUEUE_SIZE) -> Iterator[Features]:
+    def stream(
+        self, frames: Iterable[Union[np.ndarray, PathLike]], queue_size: int = DEFAULT_QUEUE_SIZE
+    ) -> Iterator[Features]:
         """Features of each frame, in order, with the backend of the next frame overlapping the
         post-processing of this one (runtime/streaming.py: a worker thread, a bounded queue).
 
@@ -102,9 +136,7 @@ class SuperPoint:
         worker's own Python work for the GIL. Breaking out of the loop, or an error in either
         stage, stops and joins the worker; the error is raised here.
         """
-        placements = (self.config.softmax,)
-        return pipelined(frames, self.execute, lambda run: self.finish(run, placements)[placements[0]],
-                         queue_size, prepare=self.prepare)
+        return pipelined(frames, self.execute, self.report, queue_size, prepare=self.prepare)
 
     def run_backend(self, image: Union[np.ndarray, PathLike]) -> BackendRun:
         """The first half of ``detect``: preprocess, encode and run the backend."""
@@ -114,7 +146,7 @@ class SuperPoint:
         """Preprocess and encode one image for the backend (``execute``)."""
         t0 = time.perf_counter()
         pre = preprocess(image)
-        fixed = getattr(self.backend, "fixed_size", None)
+        fixed = self.backend.fixed_size
         if fixed is not None and pre.size != tuple(fixed):
             raise ImageError(
                 f"the model takes {fixed[0]}x{fixed[1]} (HxW) but the image gives {pre.size[0]}x{pre.size[1]} "
@@ -130,25 +162,45 @@ class SuperPoint:
             return BackendRun(prepared.pre, None, {"preprocess": prepared.preprocess_s, "backend": 0.0})
         t1 = time.perf_counter()
         outputs = self.backend.run(prepared.x)
-        return BackendRun(prepared.pre, outputs, {"preprocess": prepared.preprocess_s,
-                                                  "backend": time.perf_counter() - t1})
+        return BackendRun(
+            prepared.pre, outputs, {"preprocess": prepared.preprocess_s, "backend": time.perf_counter() - t1}
+        )
+
+    def report(self, run: BackendRun) -> Features:
+        """The Features of one backend run with the configured placement (``auto``: probe, then the choice)."""
+        if self.auto is None:
+            return self.finish(run, (self.config.softmax,))[self.config.softmax]
+        results = self.finish(run, self.auto.placements(run.pre.size))
+        if run.outputs is None:
+            return next(iter(results.values()))
+        return results[self.auto.record(run.timings["preprocess"] + run.timings["backend"], results)]
 
     def finish(self, run: BackendRun, placements) -> Dict[str, Features]:
         """The second half of ``detect``: post-process one backend run for each placement."""
         pre = run.pre
         if run.outputs is None:
-            return {p: self._no_features(pre, run.timings["preprocess"], p) for p in placements}
+            return {p: self._no_features(pre, run.timings["preprocess"], placement_name(p)) for p in placements}
         fix_points = {role: info.fix_point for role, info in self.backend.outputs.items()}
         result = {}
-        for placement in placements:
+        for asked in placements:
+            placement = placement_name(asked)
             t3 = time.perf_counter()
-            det = postprocess(run.outputs, fix_points, replace(self.config, softmax=placement), self.descriptors)
+            det = postprocess(
+                run.outputs, fix_points, replace(self.config, softmax=placement), self.descriptors, self.backend.softmax
+            )
             keypoints = det.keypoints + np.array(pre.offset, np.float32)
             timings = {**run.timings, **det.timings}
             timings["total"] = run.timings["preprocess"] + run.timings["backend"] + time.perf_counter() - t3
-            result[placement] = Features(keypoints, det.scores, det.descriptors, pre.source_size, timings,
-                                         getattr(self.backend, "name", type(self.backend).__name__), placement,
-                                         det.cells_evaluated)
+            result[asked] = Features(
+                keypoints,
+                det.scores,
+                det.descriptors,
+                pre.source_size,
+                timings,
+                self.backend.name,
+                placement,
+                det.cells_evaluated,
+            )
         return result
 
     def _no_features(self, pre, elapsed: float, placement: str) -> Features:
@@ -156,6 +208,14 @@ class SuperPoint:
         artefact of its biases (the default weights fire a periodic grid on a black frame)."""
         timings = {k: 0.0 for k in ("backend", "softmax", "nms", "descriptors")}
         timings["preprocess"] = timings["total"] = elapsed
-        desc = np.zeros((0, 256), np.float32) if self.descriptors else None
-        return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), desc, pre.source_size, timings,
-                        getattr(self.backend, "name", type(self.backend).__name__), placement, 0.0)
+        desc = np.zeros((0, DESC_CHANNELS), np.float32) if self.descriptors else None
+        return Features(
+            np.zeros((0, 2), np.float32),
+            np.zeros(0, np.float32),
+            desc,
+            pre.source_size,
+            timings,
+            self.backend.name,
+            placement,
+            0.0,
+        )

@@ -1,9 +1,10 @@
 """The one post-processing, shared by every backend: raw heads -> keypoints, scores, descriptors.
 
-softmax (placement ``ps``, ``ps-sparse``, or the model's own for ``dpu``) -> drop dustbin ->
+softmax (placement ``ps``, ``ps-sparse``, or the model's own int8 recipe for ``ps-int8``) -> drop dustbin ->
 depth-to-space (channel i*8+j of cell (m, n) -> pixel (8m+i, 8n+j)) -> threshold -> exact
 greedy NMS -> border removal -> top-k -> bilinear descriptors.
 """
+
 import time
 from dataclasses import dataclass
 from typing import Dict, Optional
@@ -11,34 +12,11 @@ from typing import Dict, Optional
 import cv2
 import numpy as np
 
+from ..core.contract import CELL, DUSTBIN, PostprocessConfig, SoftmaxRecipe
+from ..core.errors import BackendError, ConfigError
 from .descriptors import sample_descriptors
-from .errors import BackendError, ConfigError
 from .nms import nms
-from .softmax import DUSTBIN, cell_probabilities, channel_major
-
-CELL = 8
-PLACEMENTS = ("ps", "ps-sparse", "dpu")
-
-
-@dataclass(frozen=True)
-class PostprocessConfig:
-    """Detection parameters (defaults of the original SuperPoint demo, top-k 1000)."""
-
-    softmax: str = "ps"
-    threshold: float = 0.015
-    nms_radius: int = 4
-    border: int = 4
-    max_keypoints: Optional[int] = 1000
-
-    def __post_init__(self):
-        if self.softmax not in PLACEMENTS:
-            raise ConfigError(f"softmax placement must be one of {PLACEMENTS}, got {self.softmax!r}")
-        if not 0.0 < self.threshold < 1.0:
-            raise ConfigError(f"the detection threshold must lie in (0, 1), got {self.threshold}")
-        if self.nms_radius < 0 or self.border < 0:
-            raise ConfigError(f"nms_radius and border must be >= 0, got {self.nms_radius}, {self.border}")
-        if self.max_keypoints is not None and self.max_keypoints < 0:
-            raise ConfigError(f"max_keypoints must be >= 0 or None, got {self.max_keypoints}")
+from .softmax import cell_probabilities, channel_major
 
 
 @dataclass
@@ -52,19 +30,24 @@ class Detections:
     cells_evaluated: float
 
 
-def _point_probabilities(outputs, fix_points, config: PostprocessConfig):
+def _point_probabilities(outputs, fix_points, config: PostprocessConfig, model_softmax: Optional[SoftmaxRecipe]):
     """(cells, probs [64, K]) from the backend outputs, according to the placement."""
-    if config.softmax == "dpu":
-        if "prob" not in outputs:
+    if config.softmax == "auto":
+        raise ConfigError(
+            "softmax placement 'auto' is chosen per stream (SuperPoint.stream); "
+            "post-process one frame with ps, ps-sparse or ps-int8"
+        )
+    if config.softmax == "ps-int8":
+        if model_softmax is None:
             raise BackendError(
-                "softmax placement 'dpu' needs a backend whose model computes the softmax itself "
-                "(output 'prob'); this backend only provides raw logits. Use --softmax ps or ps-sparse, "
-                "or a model compiled with its softmax."
+                "softmax placement ps-int8 (alias dpu) runs the model's own int8 softmax, and this backend's model "
+                "has none (a float model, or an xmodel without a softmax subgraph the PS can run). Use --softmax ps "
+                "or ps-sparse, or the int8 or dpu backend."
             )
-        prob = outputs["prob"][0]
+        prob = model_softmax(outputs["semi"])[0]
         probs = channel_major(prob.reshape(-1, prob.shape[-1]))[:DUSTBIN].astype(np.float32)
-        if fix_points.get("prob") is not None:
-            probs *= np.float32(2.0 ** -fix_points["prob"])
+        if model_softmax.fix_point_out is not None:
+            probs *= np.float32(2.0**-model_softmax.fix_point_out)
         return np.arange(probs.shape[1]), probs
     semi = outputs["semi"][0]
     flat = semi.reshape(-1, semi.shape[-1])
@@ -85,13 +68,19 @@ def candidates(cells: np.ndarray, probs: np.ndarray, threshold: float, map_width
     return cell_y * CELL + channels // CELL, cell_x * CELL + channels % CELL, scores
 
 
-def postprocess(outputs: Dict[str, np.ndarray], fix_points: Dict[str, Optional[int]],
-                config: PostprocessConfig, descriptors: bool = True) -> Detections:
-    """Detections from NHWC backend outputs {"semi": [1,Hc,Wc,65], "desc": [1,Hc,Wc,256]}."""
+def postprocess(
+    outputs: Dict[str, np.ndarray],
+    fix_points: Dict[str, Optional[int]],
+    config: PostprocessConfig,
+    descriptors: bool = True,
+    model_softmax: Optional[SoftmaxRecipe] = None,
+) -> Detections:
+    """Detections from NHWC backend outputs {"semi": [1,Hc,Wc,65], "desc": [1,Hc,Wc,256]}; ``model_softmax`` is
+    the backend's own softmax recipe, which placement ps-int8 runs."""
     t0 = time.perf_counter()
-    hc, wc = outputs["semi"].shape[1:3] if "semi" in outputs else outputs["prob"].shape[1:3]
+    hc, wc = outputs["semi"].shape[1:3]
     height, width = hc * CELL, wc * CELL
-    cells, probs = _point_probabilities(outputs, fix_points, config)
+    cells, probs = _point_probabilities(outputs, fix_points, config, model_softmax)
     t1 = time.perf_counter()
     ys, xs, scores = candidates(cells, probs, config.threshold, wc)
     keep = nms(ys, xs, scores, (height, width), config.nms_radius)

@@ -4,17 +4,18 @@ Cropping (not padding) is used: padding would add an artificial edge that the de
 The crop is centred and its offset is kept, so keypoints can be returned in the caller's pixel
 frame. Backends with an int8 input get the image quantised by ``quantize_input`` (DPU rounding).
 """
+
 from dataclasses import dataclass
 from typing import Optional, Tuple, Union
 
 import cv2
 import numpy as np
 
-from .errors import ImageError
-from .fixed_point import float2fix
-from .io import PathLike, read_image
+from ..core.contract import CELL
+from ..core.errors import ImageError
+from ..core.fixed_point import float2fix
+from ..core.io import PathLike, read_image
 
-CELL = 8
 MIN_SIDE = 16
 
 
@@ -45,9 +46,7 @@ def to_grey_float(image: np.ndarray) -> np.ndarray:
         code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
         image = cv2.cvtColor(np.ascontiguousarray(image), code)
     if image.ndim != 2:
-        raise ImageError(
-            f"expected a grey (H, W) or colour (H, W, 3|4) image, got shape {image.shape}"
-        )
+        raise ImageError(f"expected a grey (H, W) or colour (H, W, 3|4) image, got shape {image.shape}")
     if image.dtype == np.uint8:
         return image.astype(np.float32) * np.float32(1.0 / 255.0)
     if image.dtype == np.uint16:
@@ -86,7 +85,7 @@ def preprocess(image: Union[np.ndarray, PathLike], size: Optional[Tuple[int, int
         image = read_image(image)
     grey = to_grey_float(image)
     y0, x0, h, w = crop_window(grey.shape[0], grey.shape[1], size)
-    crop = np.ascontiguousarray(grey[y0:y0 + h, x0:x0 + w])
+    crop = np.ascontiguousarray(grey[y0 : y0 + h, x0 : x0 + w])
     return Preprocessed(crop, (x0, y0), (grey.shape[0], grey.shape[1]))
 
 
@@ -116,4 +115,4 @@ def fit_to_size(image: np.ndarray, height: int, width: int):
     sx, sy = new_w / w0, new_h / h0
     # Pixel centres at integer coordinates: x' = s (x + 0.5) - 0.5 - offset.
     t = np.array([[sx, 0, 0.5 * sx - 0.5 - x0], [0, sy, 0.5 * sy - 0.5 - y0], [0, 0, 1]])
-    return np.ascontiguousarray(resized[y0:y0 + height, x0:x0 + width]), t
+    return np.ascontiguousarray(resized[y0 : y0 + height, x0 : x0 + width]), t

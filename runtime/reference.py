@@ -5,11 +5,12 @@ Python-loop greedy NMS on a padded grid, border removal, top-k, and a per-point 
 sample of the dense L2-normalised descriptor map. It is the yardstick that the tests compare
 the fast post-processing with, and the baseline of ``superpoint-dpu bench postprocess``.
 """
+
 import math
 
 import numpy as np
 
-CELL = 8
+from ..core.contract import CELL, DEFAULT_BORDER, DEFAULT_MAX_KEYPOINTS, DEFAULT_NMS_RADIUS, DEFAULT_THRESHOLD
 
 
 def reference_softmax(semi_chw: np.ndarray) -> np.ndarray:
@@ -39,7 +40,7 @@ def reference_nms(ys, xs, scores, shape, radius: int):
         y, x = int(ys[i]) + radius, int(xs[i]) + radius
         if not taken[y, x]:
             keep.append(i)
-            taken[y - radius:y + radius + 1, x - radius:x + radius + 1] = True
+            taken[y - radius : y + radius + 1, x - radius : x + radius + 1] = True
     return np.array(keep, dtype=np.int64)
 
 
@@ -54,13 +55,24 @@ def reference_sample(desc_chw: np.ndarray, xy: np.ndarray) -> np.ndarray:
         cy = min(max((y - 3.5) / CELL, 0.0), hc - 1)
         x0, y0 = min(int(math.floor(cx)), wc - 2), min(int(math.floor(cy)), hc - 2)
         ax, ay = cx - x0, cy - y0
-        v = ((1 - ax) * (1 - ay) * dense[:, y0, x0] + ax * (1 - ay) * dense[:, y0, x0 + 1]
-             + (1 - ax) * ay * dense[:, y0 + 1, x0] + ax * ay * dense[:, y0 + 1, x0 + 1])
+        v = (
+            (1 - ax) * (1 - ay) * dense[:, y0, x0]
+            + ax * (1 - ay) * dense[:, y0, x0 + 1]
+            + (1 - ax) * ay * dense[:, y0 + 1, x0]
+            + ax * ay * dense[:, y0 + 1, x0 + 1]
+        )
         out[k] = v / max(np.linalg.norm(v), 1e-12)
     return out.astype(np.float32)
 
 
-def reference_postprocess(semi_hwc, desc_hwc, threshold=0.015, radius=4, border=4, max_keypoints=1000):
+def reference_postprocess(
+    semi_hwc,
+    desc_hwc,
+    threshold=DEFAULT_THRESHOLD,
+    radius=DEFAULT_NMS_RADIUS,
+    border=DEFAULT_BORDER,
+    max_keypoints=DEFAULT_MAX_KEYPOINTS,
+):
     """(keypoints [N, 2] (x, y), scores [N], descriptors [N, 256]) from float [Hc, Wc, C] heads."""
     prob = reference_softmax(np.transpose(semi_hwc, (2, 0, 1)))
     heat = reference_heatmap(prob[:-1]).astype(np.float32)

@@ -11,15 +11,16 @@ The logits are handled channel-major ([65, cells]): reductions over the 65 chann
 then element-wise passes over contiguous rows, far faster than reducing 65-long rows, and
 the arithmetic of each cell does not depend on which other cells are computed with it.
 """
+
 import math
 from typing import Optional, Tuple
 
 import cv2
 import numpy as np
 
-from .errors import ConfigError
+from ..core.contract import DUSTBIN
+from ..core.errors import ConfigError
 
-DUSTBIN = 64
 # Slack that keeps the skip test conservative against float rounding in the softmax itself.
 _LOGIT_SLACK = 1e-4
 # exp(x) of float32 stays finite (and 65 of them summed) for |x| up to here.
@@ -64,7 +65,7 @@ def needs_shift(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int])
     Decided from each cell's largest logit (max of its best position and its dustbin) over the
     whole map, so that dense and sparse computations of a cell are the same arithmetic.
     """
-    scale = 1.0 if fix_point is None else 2.0 ** -fix_point
+    scale = 1.0 if fix_point is None else 2.0**-fix_point
     if best.dtype == np.int8:
         return 128.0 * scale > _EXP_SAFE
     cell_max = np.maximum(best, dustbin)
@@ -74,9 +75,9 @@ def needs_shift(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int])
 def _survivors(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
     margin = logit_margin(threshold)
     if best.dtype == np.int8:
-        bound = math.ceil(margin * 2.0 ** fix_point - 1e-6)
+        bound = math.ceil(margin * 2.0**fix_point - 1e-6)
         return np.flatnonzero(best.astype(np.int16) - dustbin.astype(np.int16) >= bound)
-    scale = 1.0 if fix_point is None else 2.0 ** -fix_point
+    scale = 1.0 if fix_point is None else 2.0**-fix_point
     return np.flatnonzero((best - dustbin) * np.float32(scale) >= np.float32(margin - _LOGIT_SLACK))
 
 
@@ -89,12 +90,13 @@ def _to_float(logits: np.ndarray, fix_point: Optional[int], owned: bool) -> np.n
     """float32 logits, dequantised with the fix point, that the softmax may overwrite."""
     out = logits if owned and logits.dtype == np.float32 else logits.astype(np.float32)
     if fix_point is not None:
-        out *= np.float32(2.0 ** -fix_point)
+        out *= np.float32(2.0**-fix_point)
     return out
 
 
-def cell_probabilities(semi: np.ndarray, fix_point: Optional[int], threshold: float,
-                       sparse: bool) -> Tuple[np.ndarray, np.ndarray]:
+def cell_probabilities(
+    semi: np.ndarray, fix_point: Optional[int], threshold: float, sparse: bool
+) -> Tuple[np.ndarray, np.ndarray]:
     """(cells, probs [64, K]): cell indices into the flattened H/8 x W/8 grid and their probabilities.
 
     ``semi`` is [cells, 65] (int8 with ``fix_point``, or float); dense mode returns every cell,

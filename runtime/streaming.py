@@ -15,13 +15,13 @@ exit — exhausted input, an error in either stage, the caller breaking out of t
 KeyboardInterrupt — stops the worker and joins it before control returns to the caller; an error
 raised in the worker is re-raised in the caller's thread.
 """
-import itertools
+
 import queue
 import threading
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator, Optional, TypeVar
 
-from .errors import ConfigError
+from ..core.errors import ConfigError
 
 DEFAULT_QUEUE_SIZE = 2
 _POLL_S = 0.05  # how often a worker blocked on a full queue checks for a stop request
@@ -42,9 +42,14 @@ class _Failure:
 _DONE = object()
 
 
-def pipelined(items: Iterable[Item], produce: Callable[[Prepared], Staged], consume: Callable[[Staged], Result],
-              queue_size: int = DEFAULT_QUEUE_SIZE, name: str = "superpoint-stream",
-              prepare: Optional[Callable[[Item], Prepared]] = None) -> Iterator[Result]:
+def pipelined(
+    items: Iterable[Item],
+    produce: Callable[[Prepared], Staged],
+    consume: Callable[[Staged], Result],
+    queue_size: int = DEFAULT_QUEUE_SIZE,
+    name: str = "superpoint-stream",
+    prepare: Optional[Callable[[Item], Prepared]] = None,
+) -> Iterator[Result]:
     """``consume(produce(prepare(item)))`` for every item, in order; ``prepare`` (default: none),
     ``produce`` and the iteration of ``items`` run in a worker thread, ``consume`` in the caller's.
 

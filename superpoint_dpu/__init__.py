@@ -3,7 +3,8 @@
 The public API is imported lazily (PEP 562) so that ``import superpoint_dpu.models`` in the
 Vitis AI docker, or ``superpoint_dpu.runtime`` on the board, pulls in nothing it does not need.
 """
-from .runtime.lazy import lazy_getattr
+
+from .core.lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
@@ -11,14 +12,14 @@ _API = {
     "SuperPoint": "runtime.pipeline",
     "Features": "runtime.pipeline",
     "preprocess": "runtime.preprocess",
-    "read_image": "runtime.io",
-    "match_descriptors": "evaluation.matching",
-    "SuperPointDpuError": "runtime.errors",
-    "ImageError": "runtime.errors",
-    "WeightsError": "runtime.errors",
-    "ModelError": "runtime.errors",
-    "BackendError": "runtime.errors",
-    "XModelError": "runtime.errors",
+    "read_image": "core.io",
+    "match_descriptors": "runtime.matching",
+    "SuperPointDpuError": "core.errors",
+    "ImageError": "core.errors",
+    "WeightsError": "core.errors",
+    "ModelError": "core.errors",
+    "BackendError": "core.errors",
+    "XModelError": "core.errors",
 }
 __all__ = sorted(_API) + ["__version__"]
 

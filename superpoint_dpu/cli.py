@@ -1,31 +1,78 @@
 """The ``superpoint-dpu`` command."""
+
 import argparse
 import sys
 from pathlib import Path
 from typing import List, Optional
 
-from .runtime.errors import SuperPointDpuError
+from .core.contract import (
+    BACKEND_HELP,
+    BACKENDS,
+    DEFAULT_MAX_KEYPOINTS,
+    DEFAULT_NMS_RADIUS,
+    DEFAULT_THRESHOLD,
+    PLACEMENT_ALIASES,
+    PLACEMENT_CHOICES,
+    PLACEMENT_HELP,
+    PLACEMENTS,
+)
+from .core.errors import SuperPointDpuError
+
+PER_FRAME_PLACEMENTS = PLACEMENTS + tuple(PLACEMENT_ALIASES)  # "auto" decides per stream, not per image
 
 
 def _detector_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("torch", "onnx", "int8", "dpu"), default="torch",
-                        help="torch (FP32), onnx (FP32 ONNX), int8 (INT8 QDQ model, DPU emulation) or dpu "
-                             "(a compiled xmodel on the board's DPU through pynq_dpu)")
-    parser.add_argument("--model", type=Path, help="ONNX model for --backend onnx (default: export the weights), "
-                                                   "INT8 QDQ model for --backend int8, .xmodel for --backend dpu")
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="torch",
+        help="; ".join(f"{name}: {text}" for name, text in BACKEND_HELP.items()),
+    )
+    parser.add_argument(
+        "--model",
+        type=Path,
+        help="ONNX model for --backend onnx (default: export the weights), "
+        "INT8 QDQ model for --backend int8, .xmodel for --backend dpu",
+    )
     parser.add_argument("--weights", type=Path, help="weights file (default: $SUPERPOINT_DPU_WEIGHTS or the built-in)")
-    parser.add_argument("--softmax", choices=("ps", "ps-sparse", "dpu"), default="ps", help="softmax placement")
-    parser.add_argument("--threshold", type=float, default=0.015, help="detection threshold (default 0.015)")
-    parser.add_argument("--nms-radius", type=int, default=4, help="NMS radius in pixels (default 4)")
-    parser.add_argument("--max-keypoints", type=int, default=1000, help="keep the N best points; 0 = all (default 1000)")
+    parser.add_argument(
+        "--softmax",
+        choices=PLACEMENT_CHOICES,
+        default="ps",
+        help="softmax placement: "
+        + "; ".join(f"{n}: {t}" for n, t in PLACEMENT_HELP.items())
+        + "; dpu: the old name of ps-int8",
+    )
+    parser.add_argument(
+        "--threshold", type=float, default=DEFAULT_THRESHOLD, help=f"detection threshold (default {DEFAULT_THRESHOLD})"
+    )
+    parser.add_argument(
+        "--nms-radius",
+        type=int,
+        default=DEFAULT_NMS_RADIUS,
+        help=f"NMS radius in pixels (default {DEFAULT_NMS_RADIUS})",
+    )
+    parser.add_argument(
+        "--max-keypoints",
+        type=int,
+        default=DEFAULT_MAX_KEYPOINTS,
+        help=f"keep the N best points; 0 = all (default {DEFAULT_MAX_KEYPOINTS})",
+    )
 
 
-def _pipeline(args, descriptors: bool = True):
+def _pipeline(args, descriptors: bool = True, softmax: Optional[str] = None):
     from .runtime.pipeline import SuperPoint
 
-    return SuperPoint(args.backend, weights=args.weights, model=args.model, softmax=args.softmax,
-                      threshold=args.threshold, nms_radius=args.nms_radius,
-                      max_keypoints=args.max_keypoints or None, descriptors=descriptors)
+    return SuperPoint(
+        args.backend,
+        weights=args.weights,
+        model=args.model,
+        softmax=softmax or args.softmax,
+        threshold=args.threshold,
+        nms_radius=args.nms_radius,
+        max_keypoints=args.max_keypoints or None,
+        descriptors=descriptors,
+    )
 
 
 def cmd_weights(args) -> int:
@@ -33,8 +80,10 @@ def cmd_weights(args) -> int:
 
     _, info = load_superpoint(args.weights)
     print(f"path:    {info.path}\nsource:  {info.source}\nlayout:  {info.layout}\nsha256:  {info.sha256}")
-    print(f"input:   {info.file_in_channels} channel(s) in the file"
-          + (", folded to 1 (sum over input channels)" if info.folded else ""))
+    print(
+        f"input:   {info.file_in_channels} channel(s) in the file"
+        + (", folded to 1 (sum over input channels)" if info.folded else "")
+    )
     return 0
 
 
@@ -43,10 +92,17 @@ def cmd_export(args) -> int:
     from .models.weights import load_superpoint
 
     network, info = load_superpoint(args.weights)
-    report = export_onnx(network, args.out, args.height, args.width,
-                         metadata={"weights_sha256": info.sha256, "weights_source": info.source})
-    print(f"wrote {args.out} ({args.height}x{args.width}, {info.layout} layout); "
-          f"max relative difference to PyTorch: semi {report['semi']:.2e}, desc {report['desc']:.2e}")
+    report = export_onnx(
+        network,
+        args.out,
+        args.height,
+        args.width,
+        metadata={"weights_sha256": info.sha256, "weights_source": info.source},
+    )
+    print(
+        f"wrote {args.out} ({args.height}x{args.width}, {info.layout} layout); "
+        f"max relative difference to PyTorch: semi {report['semi']:.2e}, desc {report['desc']:.2e}"
+    )
     return 0
 
 
@@ -55,26 +111,34 @@ def _plot_path(base: Path, index: int, count: int, image: str) -> Path:
 
 
 def cmd_detect(args) -> int:
+    from .core.io import read_image, write_image_atomic, write_json_atomic
     from .evaluation.drawing import draw_keypoints
-    from .runtime.io import read_image, write_image_atomic, write_json_atomic
 
     sp = _pipeline(args, descriptors=args.descriptors)
     results = []
     for k, name in enumerate(args.images):
         image = read_image(name)
         feats = sp.detect(image)
-        entry = {"image": str(name), "height": feats.image_size[0], "width": feats.image_size[1],
-                 "keypoints": feats.keypoints.tolist(), "scores": feats.scores.tolist()}
+        entry = {
+            "image": str(name),
+            "height": feats.image_size[0],
+            "width": feats.image_size[1],
+            "keypoints": feats.keypoints.tolist(),
+            "scores": feats.scores.tolist(),
+        }
         if args.descriptors:
             entry["descriptors"] = feats.descriptors.tolist()
         results.append(entry)
         t = feats.timings
-        print(f"{name}: {len(feats)} keypoints ({feats.backend}, softmax {feats.softmax}); backend "
-              f"{1e3 * t['backend']:.1f} ms, post-processing "
-              f"{1e3 * (t['softmax'] + t['nms'] + t['descriptors']):.2f} ms")
+        print(
+            f"{name}: {len(feats)} keypoints ({feats.backend}, softmax {feats.softmax}); backend "
+            f"{1e3 * t['backend']:.1f} ms, post-processing "
+            f"{1e3 * (t['softmax'] + t['nms'] + t['descriptors']):.2f} ms"
+        )
         if args.plot:
-            path = write_image_atomic(_plot_path(args.plot, k, len(args.images), name),
-                                      draw_keypoints(image, feats.keypoints))
+            path = write_image_atomic(
+                _plot_path(args.plot, k, len(args.images), name), draw_keypoints(image, feats.keypoints)
+            )
             print(f"  keypoints drawn in {path}")
     if args.json:
         write_json_atomic(args.json, results)
@@ -83,10 +147,10 @@ def cmd_detect(args) -> int:
 
 
 def cmd_match(args) -> int:
+    from .core.io import read_image, write_image_atomic, write_json_atomic
     from .evaluation.demo import match_pair
     from .evaluation.drawing import draw_matches
     from .evaluation.homography import read_homography
-    from .runtime.io import read_image, write_image_atomic, write_json_atomic
 
     sp = _pipeline(args)
     image1, image2 = read_image(args.image1), read_image(args.image2)
@@ -102,9 +166,14 @@ def cmd_match(args) -> int:
         write_image_atomic(args.plot, draw_matches(image1, image2, f1.keypoints, f2.keypoints, row["pairs"], correct))
         print(f"matches drawn in {args.plot}")
     if args.json:
-        out = {"image1": str(args.image1), "image2": str(args.image2), "keypoints": row["keypoints"],
-               "matches": row["pairs"].tolist(), "points1": f1.keypoints[row["pairs"][:, 0]].tolist(),
-               "points2": f2.keypoints[row["pairs"][:, 1]].tolist()}
+        out = {
+            "image1": str(args.image1),
+            "image2": str(args.image2),
+            "keypoints": row["keypoints"],
+            "matches": row["pairs"].tolist(),
+            "points1": f1.keypoints[row["pairs"][:, 0]].tolist(),
+            "points2": f2.keypoints[row["pairs"][:, 1]].tolist(),
+        }
         out.update({k: row[k] for k in ("precision@1px", "precision@3px") if k in row})
         write_json_atomic(args.json, out)
         print(f"wrote {args.json}")
@@ -121,9 +190,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_bench_postprocess(args) -> int:
+    from .core.artifacts import sample_path
+    from .core.io import write_json_atomic
     from .evaluation.bench_postprocess import format_table, network_outputs, run_bench
-    from .evaluation.data import sample_path
-    from .runtime.io import write_json_atomic
 
     image = args.image or sorted(sample_path("tum_fr2_desk").glob("*.png"))[0]
     outputs, fix_points = network_outputs(image, args.height, args.width, args.weights, args.model)
@@ -135,18 +204,28 @@ def cmd_bench_postprocess(args) -> int:
 
 
 def cmd_bench_softmax(args) -> int:
+    from .core.io import write_json_atomic, write_text_atomic
     from .evaluation.softmax_bench import PAPER_SIZES, format_paper_comparison, format_tables, run_softmax_bench
-    from .runtime.io import write_json_atomic, write_text_atomic
 
     if args.backend == "int8" and args.model is None:
-        from .evaluation.demo import cached_int8_model
+        from .quantize.ptq import cached_int8_model
 
         args.model = cached_int8_model(args.weights, 480, 640)
         print(f"INT8 model: {args.model} (re-targeted to each size; fix points from 480x640)")
     sizes = args.sizes or [(height, width) for height, width, _ in PAPER_SIZES]
-    bench = run_softmax_bench(args.frames, args.backend, args.model, sizes, args.placements,
-                              rounds=args.rounds, warmup=args.warmup, threads=args.threads,
-                              max_frames=args.max_frames, weights=args.weights, pace=args.pace)
+    bench = run_softmax_bench(
+        args.frames,
+        args.backend,
+        args.model,
+        sizes,
+        args.placements,
+        rounds=args.rounds,
+        warmup=args.warmup,
+        threads=args.threads,
+        max_frames=args.max_frames,
+        weights=args.weights,
+        pace=args.pace,
+    )
     table = format_tables(bench) + "\n\n" + format_paper_comparison(bench)
     print(table)
     write_json_atomic(args.json, bench.to_dict())
@@ -170,22 +249,37 @@ def _size(text: str):
 def cmd_quantize(args) -> int:
     from .quantize.ptq import PtqConfig, format_report, quantize_superpoint
 
-    config = PtqConfig(method=args.method, algorithm=args.algorithm, iterations=args.iterations, seed=args.seed,
-                       border_ring=args.border_ring, bias_correction=args.bias_correction)
-    report = quantize_superpoint(args.images, args.height, args.width, args.out, weights=args.weights,
-                                 fp32_path=args.fp32, config=config, num_images=args.num_images,
-                                 equalization=not args.no_equalization, verbose=args.verbose)
+    config = PtqConfig(
+        method=args.method,
+        algorithm=args.algorithm,
+        iterations=args.iterations,
+        seed=args.seed,
+        border_ring=args.border_ring,
+        bias_correction=args.bias_correction,
+    )
+    report = quantize_superpoint(
+        args.images,
+        args.height,
+        args.width,
+        args.out,
+        weights=args.weights,
+        fp32_path=args.fp32,
+        config=config,
+        num_images=args.num_images,
+        equalization=not args.no_equalization,
+        verbose=args.verbose,
+    )
     print(format_report(report))
     print(f"report with every quantised tensor and its fix point: {report.model.replace('.onnx', '.quant.json')}")
     return 0
 
 
 def cmd_fidelity(args) -> int:
+    from .core.io import read_image, write_json_atomic
     from .evaluation.fidelity import fidelity, format_report
     from .evaluation.hpatches import load_pairs
     from .quantize.calibration import list_images
     from .runtime.backends import OnnxBackend
-    from .runtime.io import read_image, write_json_atomic
     from .runtime.preprocess import fit_to_size
 
     size = OnnxBackend(args.int8).fixed_size
@@ -193,9 +287,18 @@ def cmd_fidelity(args) -> int:
     pairs = list(load_pairs(args.pairs, size)) if args.pairs else []
     from .evaluation.paired import parse_bar
 
-    report = fidelity(args.fp32, args.int8, images, pairs, max_keypoints=args.max_keypoints,
-                      sensitivity_images=args.sensitivity_images, rounding=args.rounding,
-                      noise_repeats=args.noise_repeats, bars=parse_bar(args.bar), stages=args.stages)
+    report = fidelity(
+        args.fp32,
+        args.int8,
+        images,
+        pairs,
+        max_keypoints=args.max_keypoints,
+        sensitivity_images=args.sensitivity_images,
+        rounding=args.rounding,
+        noise_repeats=args.noise_repeats,
+        bars=parse_bar(args.bar),
+        stages=args.stages,
+    )
     print(format_report(report))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -208,8 +311,8 @@ def _eval_size(text: str):
 
 
 def cmd_eval_compare(args) -> int:
-    from .evaluation.paired import METRICS, compare, format_differences, parse_bar, paired_rows
-    from .runtime.io import write_json_atomic
+    from .core.io import write_json_atomic
+    from .evaluation.paired import METRICS, compare, format_differences, paired_rows, parse_bar
 
     bars = parse_bar(args.bar)
     rows, a, b = paired_rows(args.reports, args.a, args.b)
@@ -234,24 +337,31 @@ def cmd_eval_tables(args) -> int:
 
 
 def cmd_eval_hpatches(args) -> int:
+    from .core.io import write_json_atomic
     from .evaluation.hpatches_eval import DEFAULT_SIZE, evaluate_hpatches, format_report
-    from .runtime.io import write_json_atomic
 
     if args.backend == "int8" and args.model is None and args.size != "native":
-        from .evaluation.demo import cached_int8_model
+        from .quantize.ptq import cached_int8_model
 
         args.model = cached_int8_model(args.weights, *(args.size or DEFAULT_SIZE))
         print(f"INT8 model: {args.model} (calibrated on the bundled TUM frames)")
     placements = list(dict.fromkeys(args.softmax))
-    primary = "dpu" if "dpu" in placements else placements[0]
     if args.detector:
         from .evaluation.anchors import OpenCvDetector
 
         sp = OpenCvDetector(args.detector, args.max_keypoints or None)
     else:
-        sp = _pipeline(argparse.Namespace(**{**vars(args), "softmax": primary}))
-    report = evaluate_hpatches(sp, args.pairs, placements, size=args.size, top_k=args.top_k, epsilon=args.epsilon,
-                               model=str(args.model) if args.model else None, cache=args.cache)
+        sp = _pipeline(args, softmax=placements[0])
+    report = evaluate_hpatches(
+        sp,
+        args.pairs,
+        placements,
+        size=args.size,
+        top_k=args.top_k,
+        epsilon=args.epsilon,
+        model=str(args.model) if args.model else None,
+        cache=args.cache,
+    )
     print(format_report(report, per_pair=not args.means_only))
     if args.json:
         write_json_atomic(args.json, report.to_dict())
@@ -260,16 +370,16 @@ def cmd_eval_hpatches(args) -> int:
 
 
 def cmd_eval_vo(args) -> int:
+    from .core.io import read_image
     from .evaluation.odometry import OdometryConfig, evaluate_odometry, format_report
     from .evaluation.sequences import load_sequence
-    from .runtime.io import read_image
 
     sequence = load_sequence(args.sequence, camera=args.camera)
     if args.frames:
         sequence = sequence.select(args.frames)
     size = args.size
     if args.backend == "int8" and args.model is None:
-        from .evaluation.demo import cached_int8_model
+        from .quantize.ptq import cached_int8_model
 
         if size is None:
             height, width = read_image(sequence.frames[0].image).shape[:2]
@@ -288,8 +398,9 @@ def cmd_eval_vo(args) -> int:
 def _training_images(args, size):
     from .quantize.training_data import load_training_images
 
-    return load_training_images(args.images, size[0], size[1], num_images=args.num_images, seed=args.seed,
-                                exclude=args.exclude or ())
+    return load_training_images(
+        args.images, size[0], size[1], num_images=args.num_images, seed=args.seed, exclude=args.exclude or ()
+    )
 
 
 def _adaptation(args):
@@ -303,10 +414,11 @@ def cmd_labels(args) -> int:
     from .quantize.labels import make_labels
 
     data = _training_images(args, args.size)
-    index = make_labels(data.images, data.paths, args.out, _adaptation(args), weights=args.weights,
-                        device=args.device)
-    print(f"homographic-adaptation labels of {len(data)} images at {args.size[0]}x{args.size[1]} "
-          f"({args.homographies} homographies) in {index.parent}; index {index}")
+    index = make_labels(data.images, data.paths, args.out, _adaptation(args), weights=args.weights, device=args.device)
+    print(
+        f"homographic-adaptation labels of {len(data)} images at {args.size[0]}x{args.size[1]} "
+        f"({args.homographies} homographies) in {index.parent}; index {index}"
+    )
     return 0
 
 
@@ -315,8 +427,17 @@ def cmd_qat(args) -> int:
     from .quantize.qat import QatConfig, format_result, train
     from .quantize.qat_export import export_qat, format_export
 
-    config = QatConfig(bits=args.bits, steps=args.steps, batch=args.batch, size=args.size, lr=args.lr,
-                       lr_schedule=args.lr_schedule, distill=args.distill, seed=args.seed, device=args.device)
+    config = QatConfig(
+        bits=args.bits,
+        steps=args.steps,
+        batch=args.batch,
+        size=args.size,
+        lr=args.lr,
+        lr_schedule=args.lr_schedule,
+        distill=args.distill,
+        seed=args.seed,
+        device=args.device,
+    )
     data = _training_images(args, args.size)
     labels_dir = args.labels or args.out / "labels"
     make_labels(data.images, data.paths, labels_dir, _adaptation(args), weights=args.weights, device=args.device)
@@ -353,9 +474,14 @@ def cmd_pairs_make(args) -> int:
 
 
 def cmd_board_check(args) -> int:
-    from .evaluation.board_check import (compare_recording, default_xmodel, format_board_check, format_diffs,
-                                         run_board_check)
-    from .runtime.io import write_json_atomic
+    from .core.io import write_json_atomic
+    from .evaluation.board_check import (
+        compare_recording,
+        default_xmodel,
+        format_board_check,
+        format_diffs,
+        run_board_check,
+    )
 
     if args.compare is not None:
         if args.int8 is None:
@@ -368,12 +494,24 @@ def cmd_board_check(args) -> int:
 
     on_board, why = board_present()
     if not on_board:
-        raise SuperPointDpuError(f"board-check runs on the board, and this is not one: {why}. On a PC, `superpoint-dpu "
-                                 "inspect X.xmodel --board kv260` runs the pre-checks, and `superpoint-dpu board-check "
-                                 "--compare RECORDING.npz --int8 MODEL_int8.onnx` compares a board's recording with "
-                                 "the emulation")
-    result = run_board_check(args.xmodel or default_xmodel(), args.board, args.bitstream, args.frames,
-                             args.max_frames, args.threads, args.int8, args.record, args.rounds, args.min_pass_s)
+        raise SuperPointDpuError(
+            f"board-check runs on the board, and this is not one: {why}. On a PC, `superpoint-dpu "
+            "inspect X.xmodel --board kv260` runs the pre-checks, and `superpoint-dpu board-check "
+            "--compare RECORDING.npz --int8 MODEL_int8.onnx` compares a board's recording with "
+            "the emulation"
+        )
+    result = run_board_check(
+        args.xmodel or default_xmodel(),
+        args.board,
+        args.bitstream,
+        args.frames,
+        args.max_frames,
+        args.threads,
+        args.int8,
+        args.record,
+        args.rounds,
+        args.min_pass_s,
+    )
     print(format_board_check(result))
     path = write_json_atomic(args.json or Path(f"board_check_{result.board}.json"), result.to_dict())
     print(f"report written to {path}: send it back with the recording {result.recording}")
@@ -387,15 +525,21 @@ def cmd_compile(args) -> int:
     result = compile_xmodel(args.xmodel, args.board, args.vai, args.out, args.name, dry_run=args.dry_run)
     print(format_command(result.command))
     if not result.dry_run:
-        print(f"compiled {result.output_path}: one DPU subgraph with the SuperPoint outputs, fingerprint "
-              f"matching the {args.board} overlay (Vitis AI {args.vai}); check it with `superpoint-dpu inspect`")
+        print(
+            f"compiled {result.output_path}: one DPU subgraph with the SuperPoint outputs, fingerprint "
+            f"matching the {args.board} overlay (Vitis AI {args.vai}); check it with `superpoint-dpu inspect`"
+        )
     return 0
 
 
 def _training_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--images", nargs="+", required=True,
-                        help="training image folders (recursive; 'skimage' adds scikit-image's bundled images); "
-                             "never the evaluation pairs")
+    parser.add_argument(
+        "--images",
+        nargs="+",
+        required=True,
+        help="training image folders (recursive; 'skimage' adds scikit-image's bundled images); "
+        "never the evaluation pairs",
+    )
     parser.add_argument("--exclude", type=Path, nargs="+", help="folders whose images must not be used")
     parser.add_argument("--size", type=_size, default=(240, 320), help="training size HxW (default 240x320)")
     parser.add_argument("--num-images", type=int, help="use at most N images (sampled, seeded)")
@@ -403,13 +547,18 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", type=Path, help="float weights (default: the built-in)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--label-seed", type=int,
-                        help="seed of the labels' random homographies (default: --seed); keep it fixed to train "
-                             "with other seeds on the same cached labels")
+    parser.add_argument(
+        "--label-seed",
+        type=int,
+        help="seed of the labels' random homographies (default: --seed); keep it fixed to train "
+        "with other seeds on the same cached labels",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation")
+    parser = argparse.ArgumentParser(
+        prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("weights", help="fetch/resolve the weights; print path, layout and hash")
@@ -447,26 +596,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("quantize", help="INT8 post-training quantisation with amd-quark (XINT8, the DPU's scheme)")
-    p.add_argument("--images", type=Path, nargs="+", required=True,
-                   help="calibration image folder(s), searched recursively (not the evaluation pairs)")
+    p.add_argument(
+        "--images",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="calibration image folder(s), searched recursively (not the evaluation pairs)",
+    )
     p.add_argument("--height", type=int, required=True)
     p.add_argument("--width", type=int, required=True)
     p.add_argument("--out", type=Path, required=True, help="the INT8 QDQ model to write (…_int8.onnx)")
     p.add_argument("--fp32", type=Path, help="quantise this FP32 ONNX as it is (default: export the deployable form)")
     p.add_argument("--weights", type=Path)
-    p.add_argument("--method", choices=("minmse", "nonoverflow"), default="minmse",
-                   help="activation calibration (default minmse)")
-    p.add_argument("--algorithm", choices=("none", "adaround", "adaquant"), default="none",
-                   help="fine-tune weights after calibration (amd-quark AdaRound/AdaQuant)")
+    p.add_argument(
+        "--method", choices=("minmse", "nonoverflow"), default="minmse", help="activation calibration (default minmse)"
+    )
+    p.add_argument(
+        "--algorithm",
+        choices=("none", "adaround", "adaquant"),
+        default="none",
+        help="fine-tune weights after calibration (amd-quark AdaRound/AdaQuant)",
+    )
     p.add_argument("--iterations", type=int, default=500, help="AdaRound/AdaQuant iterations per layer")
     p.add_argument("--num-images", type=int, help="use at most N calibration images (sampled, seeded)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-equalization", action="store_true", help="skip the three-way equalisation")
-    p.add_argument("--border-ring", type=int, default=1,
-                   help="outlier-aware fix points of the H/8 tensors ignore this many border cells (0: off)")
-    p.add_argument("--bias-correction", action="store_true",
-                   help="empirical bias correction: each conv's per-channel mean output made FP32's (more of FP32's "
-                        "points and matches come back, but less precise ones; docs/HELD_OUT.md)")
+    p.add_argument(
+        "--border-ring",
+        type=int,
+        default=1,
+        help="outlier-aware fix points of the H/8 tensors ignore this many border cells (0: off)",
+    )
+    p.add_argument(
+        "--bias-correction",
+        action="store_true",
+        help="empirical bias correction: each conv's per-channel mean output made FP32's (more of FP32's "
+        "points and matches come back, but less precise ones; docs/HELD_OUT.md)",
+    )
     p.add_argument("--verbose", action="store_true", help="show amd-quark's own log")
     p.set_defaults(func=cmd_quantize)
 
@@ -475,20 +641,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8", type=Path, required=True)
     p.add_argument("--images", type=Path, help="a folder of images")
     p.add_argument("--pairs", type=Path, help="homography pairs in the HPatches layout")
-    p.add_argument("--max-keypoints", type=int, default=1000)
-    p.add_argument("--rounding", choices=("dpu", "onnxruntime"), default="dpu",
-                   help="emulation rounding of activations: the DPU's half up (default) or onnxruntime's ties to even")
-    p.add_argument("--sensitivity-images", type=int, default=2,
-                   help="images for the per-tensor sensitivity table (0: skip it)")
-    p.add_argument("--noise-repeats", type=int, default=0, metavar="K",
-                   help="evaluate the pairs K more times with every pixel moved by -1/0/+1 grey level, to show "
-                        "how much the pair metrics move on their own (default 0)")
-    p.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03: a verdict "
-                                 "(within / outside / undecided) per INT8 placement from the paired intervals")
-    p.add_argument("--stages", action="store_true",
-                   help="where the keypoints go: FP32 keypoints kept with each quantisation stage alone (input, "
-                        "weights, activations, semi), why each lost point is lost, and per tensor on "
-                        "--sensitivity-images images")
+    p.add_argument("--max-keypoints", type=int, default=DEFAULT_MAX_KEYPOINTS)
+    p.add_argument(
+        "--rounding",
+        choices=("dpu", "onnxruntime"),
+        default="dpu",
+        help="emulation rounding of activations: the DPU's half up (default) or onnxruntime's ties to even",
+    )
+    p.add_argument(
+        "--sensitivity-images", type=int, default=2, help="images for the per-tensor sensitivity table (0: skip it)"
+    )
+    p.add_argument(
+        "--noise-repeats",
+        type=int,
+        default=0,
+        metavar="K",
+        help="evaluate the pairs K more times with every pixel moved by -1/0/+1 grey level, to show "
+        "how much the pair metrics move on their own (default 0)",
+    )
+    p.add_argument(
+        "--bar",
+        help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03: a verdict "
+        "(within / outside / undecided) per INT8 placement from the paired intervals",
+    )
+    p.add_argument(
+        "--stages",
+        action="store_true",
+        help="where the keypoints go: FP32 keypoints kept with each quantisation stage alone (input, "
+        "weights, activations, semi), why each lost point is lost, and per tensor on "
+        "--sensitivity-images images",
+    )
     p.add_argument("--json", type=Path)
     p.set_defaults(func=cmd_fidelity)
 
@@ -506,12 +688,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--batch", type=int, default=2, help="image pairs per step (default 2)")
     p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
-                   help="constant (default), or cosine: anneal both learning rates to 0 over the run")
-    p.add_argument("--distill", type=float, default=1.0,
-                   help="weight of the distillation to FP32 (default 1; 0: off)")
-    p.add_argument("--export-size", type=_size, default=(480, 640),
-                   help="export the trained model at HxW (default 480x640)")
+    p.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine"),
+        default="constant",
+        help="constant (default), or cosine: anneal both learning rates to 0 over the run",
+    )
+    p.add_argument("--distill", type=float, default=1.0, help="weight of the distillation to FP32 (default 1; 0: off)")
+    p.add_argument(
+        "--export-size", type=_size, default=(480, 640), help="export the trained model at HxW (default 480x640)"
+    )
     p.set_defaults(func=cmd_qat)
 
     p = sub.add_parser("inspect", help="summary of an xmodel and, for a board, the SuperPoint deployment verdict")
@@ -523,37 +709,63 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("pairs", help="homography pairs from photographs (HPatches layout)")
     pairs = p.add_subparsers(dest="pairs_command", required=True)
-    m = pairs.add_parser("make", help="viewpoint and/or illumination pairs from single photographs, in the HPatches "
-                                      "layout that eval hpatches and fidelity --pairs read")
+    m = pairs.add_parser(
+        "make",
+        help="viewpoint and/or illumination pairs from single photographs, in the HPatches "
+        "layout that eval hpatches and fidelity --pairs read",
+    )
     m.add_argument("images", type=Path, nargs="+", help="photographs, or folders searched recursively")
     m.add_argument("--out", type=Path, required=True, help="the folder to write the sequences into")
     m.add_argument("--per-image", type=int, default=5, help="views per photograph besides the reference (default 5)")
     m.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
     m.add_argument("--size", type=_size, default=(480, 640), help="HEIGHTxWIDTH of every view (default 480x640)")
-    m.add_argument("--kind", choices=("viewpoint", "illumination", "both"), default="viewpoint",
-                   help="viewpoint (random homographies), illumination (photometric changes, H = identity), or "
-                        "both (default viewpoint)")
+    m.add_argument(
+        "--kind",
+        choices=("viewpoint", "illumination", "both"),
+        default="viewpoint",
+        help="viewpoint (random homographies), illumination (photometric changes, H = identity), or "
+        "both (default viewpoint)",
+    )
     m.set_defaults(func=cmd_pairs_make)
 
-    p = sub.add_parser("board-check", help="acceptance run on the board: pre-checks, one and several runners, raw "
-                                          "outputs recorded, bit-exactness against the emulation, Tables II/III")
-    p.add_argument("--xmodel", type=Path, help="the compiled xmodel (default: $SUPERPOINT_DPU_XMODEL, else "
-                                               "./superpoint_kv260.xmodel)")
+    p = sub.add_parser(
+        "board-check",
+        help="acceptance run on the board: pre-checks, one and several runners, raw "
+        "outputs recorded, bit-exactness against the emulation, Tables II/III",
+    )
+    p.add_argument(
+        "--xmodel",
+        type=Path,
+        help="the compiled xmodel (default: $SUPERPOINT_DPU_XMODEL, else ./superpoint_kv260.xmodel)",
+    )
     p.add_argument("--board", help="the board (default: detected)")
     p.add_argument("--bitstream", type=Path, help="a custom DPU bitstream (default: pynq_dpu's dpu.bit)")
-    p.add_argument("--frames", type=Path, nargs="+", help="folder(s) of consecutive frames (default: the bundled "
-                                                         "TUM fr2/desk frames)")
+    p.add_argument(
+        "--frames",
+        type=Path,
+        nargs="+",
+        help="folder(s) of consecutive frames (default: the bundled TUM fr2/desk frames)",
+    )
     p.add_argument("--max-frames", type=int, default=8, help="frames to run (default 8)")
-    p.add_argument("--threads", type=int, default=2, help="runners for the several-runner pass, one thread each "
-                                                          "(default 2)")
+    p.add_argument(
+        "--threads", type=int, default=2, help="runners for the several-runner pass, one thread each (default 2)"
+    )
     p.add_argument("--rounds", type=int, default=3, help="timing rounds per placement (default 3)")
     p.add_argument("--min-pass-s", type=float, default=2.0, help="shortest timed pass in seconds (default 2)")
-    p.add_argument("--int8", type=Path, help="the INT8 QDQ model with the xmodel's fix points: compare the DPU's "
-                                             "outputs with its emulation byte for byte (needs onnxruntime)")
+    p.add_argument(
+        "--int8",
+        type=Path,
+        help="the INT8 QDQ model with the xmodel's fix points: compare the DPU's "
+        "outputs with its emulation byte for byte (needs onnxruntime)",
+    )
     p.add_argument("--record", type=Path, help="where the raw int8 outputs go (default: board_check_BOARD.npz)")
     p.add_argument("--json", type=Path, help="where the report goes (default: board_check_BOARD.json)")
-    p.add_argument("--compare", type=Path, metavar="RECORDING", help="on a PC: compare a recording made on the "
-                                                                      "board with --int8's emulation, then stop")
+    p.add_argument(
+        "--compare",
+        type=Path,
+        metavar="RECORDING",
+        help="on a PC: compare a recording made on the board with --int8's emulation, then stop",
+    )
     p.set_defaults(func=cmd_board_check)
 
     p = sub.add_parser("compile", help="compile a quantised *_int.xmodel with vai_c_xir for a board, then check it")
@@ -567,31 +779,64 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluations on real data (HPatches-style metrics, visual odometry)")
     ev = p.add_subparsers(dest="evaluation", required=True)
-    e = ev.add_parser("hpatches", conflict_handler="resolve",
-                      help="repeatability, localisation error, homography correctness, MMA on HPatches-layout pairs")
+    e = ev.add_parser(
+        "hpatches",
+        conflict_handler="resolve",
+        help="repeatability, localisation error, homography correctness, MMA on HPatches-layout pairs",
+    )
     e.add_argument("pairs", type=Path, help="HPatches-layout folder (SEQ/1.*, SEQ/k.*, SEQ/H_1_k), or one sequence")
     _detector_options(e)
-    e.add_argument("--softmax", nargs="+", choices=("ps", "ps-sparse", "dpu"), default=["ps"],
-                   help="softmax placement(s); several share one backend run per image (default ps)")
-    e.add_argument("--max-keypoints", type=int, default=0,
-                   help="points kept per image before the shared-points filter; 0 = all (default)")
-    e.add_argument("--size", type=_eval_size,
-                   help="HxW: fit the images (aspect kept, centre crop, H adapted); native: as stored "
-                        "(default: the model's size, else 480x640)")
-    e.add_argument("--top-k", type=int, default=1000, help="best shared points per image (default 1000)")
+    e.add_argument(
+        "--softmax",
+        nargs="+",
+        choices=PER_FRAME_PLACEMENTS,
+        default=["ps"],
+        help="softmax placement(s); several share one backend run per image (default ps)",
+    )
+    e.add_argument(
+        "--max-keypoints",
+        type=int,
+        default=0,
+        help="points kept per image before the shared-points filter; 0 = all (default)",
+    )
+    e.add_argument(
+        "--size",
+        type=_eval_size,
+        help="HxW: fit the images (aspect kept, centre crop, H adapted); native: as stored "
+        "(default: the model's size, else 480x640)",
+    )
+    e.add_argument(
+        "--top-k",
+        type=int,
+        default=DEFAULT_MAX_KEYPOINTS,
+        help=f"best shared points per image (default {DEFAULT_MAX_KEYPOINTS})",
+    )
     e.add_argument("--epsilon", type=float, default=3.0, help="correctness distance in pixels (default 3)")
     e.add_argument("--means-only", action="store_true", help="print only the means (the JSON has every pair)")
-    e.add_argument("--cache", type=Path, help="a folder for every pair's result, written as it is done: an "
-                                              "interrupted run started again with the same --cache resumes")
-    e.add_argument("--detector", choices=("sift", "orb"), help="an OpenCV detector instead of SuperPoint, through "
-                                                              "the same pairs, matching and metrics (an anchor row)")
+    e.add_argument(
+        "--cache",
+        type=Path,
+        help="a folder for every pair's result, written as it is done: an "
+        "interrupted run started again with the same --cache resumes",
+    )
+    e.add_argument(
+        "--detector",
+        choices=("sift", "orb"),
+        help="an OpenCV detector instead of SuperPoint, through the same pairs, matching and metrics (an anchor row)",
+    )
     e.add_argument("--json", type=Path)
     e.set_defaults(func=cmd_eval_hpatches)
-    e = ev.add_parser("compare", help="two configurations on the same pairs: differences with paired bootstrap "
-                                      "intervals over sequences, and verdicts against a bar")
+    e = ev.add_parser(
+        "compare",
+        help="two configurations on the same pairs: differences with paired bootstrap "
+        "intervals over sequences, and verdicts against a bar",
+    )
     e.add_argument("reports", type=Path, nargs="+", help="one or two JSON reports of eval hpatches or fidelity")
-    e.add_argument("--a", required=True, help="the reference configuration (e.g. fp32, or 'torch ps'); with two "
-                                              "reports, taken from the first")
+    e.add_argument(
+        "--a",
+        required=True,
+        help="the reference configuration (e.g. fp32, or 'torch ps'); with two reports, taken from the first",
+    )
     e.add_argument("--b", required=True, help="the configuration compared with it; with two reports, from the second")
     e.add_argument("--metrics", nargs="+", help="metrics to compare (default prec@3 H@3 matches, and those of --bar)")
     e.add_argument("--bar", help="largest losses allowed, e.g. prec@3=0.02,H@3=0.03")
@@ -599,26 +844,49 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", type=Path, help="write the differences as JSON")
     e.set_defaults(func=cmd_eval_compare)
 
-    e = ev.add_parser("tables", help="the markdown tables of docs/HELD_OUT.md from a folder of <set>_<name>.json "
-                                     "reports (evaluation/held_out.sh writes one)")
+    e = ev.add_parser(
+        "tables",
+        help="the markdown tables of docs/HELD_OUT.md from a folder of <set>_<name>.json "
+        "reports (evaluation/held_out.sh writes one)",
+    )
     e.add_argument("folder", type=Path)
     e.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03 (a verdict column)")
     e.set_defaults(func=cmd_eval_tables)
 
-    e = ev.add_parser("vo", help="visual odometry (PnP with depth, or essential matrix) with APE/RPE against "
-                                 "the ground truth; TUM trajectory, metrics JSON, plots")
-    e.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt), rgb/ + depth/ + pose.txt (ICL-NUIM "
-                                               "snippet) or KITTI odometry folder (image_0/)")
+    e = ev.add_parser(
+        "vo",
+        help="visual odometry (PnP with depth, or essential matrix) with APE/RPE against "
+        "the ground truth; TUM trajectory, metrics JSON, plots",
+    )
+    e.add_argument(
+        "sequence",
+        type=Path,
+        help="TUM RGB-D folder (rgb.txt), rgb/ + depth/ + pose.txt (ICL-NUIM "
+        "snippet) or KITTI odometry folder (image_0/)",
+    )
     _detector_options(e)
-    e.add_argument("--mode", choices=("auto", "rgbd", "mono"), default="auto",
-                   help="rgbd (PnP with depth), mono (essential matrix, Sim(3)-aligned metrics); auto: rgbd "
-                        "when every frame has depth")
-    e.add_argument("--camera", help="calibration name (default: told by the folder), e.g. tum-fr1, tum-fr2, "
-                                    "tum-fr3, icl-nuim, kitti-00-02")
-    e.add_argument("--frames", nargs="+", help="use only these frame ids, in this order (file stems; "
-                                               "TUM: the timestamps as written in rgb.txt)")
-    e.add_argument("--size", type=_size, help="HxW: fit the frames to this network input (aspect kept, centre "
-                                               "crop; default: the model's size, else native)")
+    e.add_argument(
+        "--mode",
+        choices=("auto", "rgbd", "mono"),
+        default="auto",
+        help="rgbd (PnP with depth), mono (essential matrix, Sim(3)-aligned metrics); auto: rgbd "
+        "when every frame has depth",
+    )
+    e.add_argument(
+        "--camera",
+        help="calibration name (default: told by the folder), e.g. tum-fr1, tum-fr2, tum-fr3, icl-nuim, kitti-00-02",
+    )
+    e.add_argument(
+        "--frames",
+        nargs="+",
+        help="use only these frame ids, in this order (file stems; TUM: the timestamps as written in rgb.txt)",
+    )
+    e.add_argument(
+        "--size",
+        type=_size,
+        help="HxW: fit the frames to this network input (aspect kept, centre "
+        "crop; default: the model's size, else native)",
+    )
     e.add_argument("--reprojection-px", type=float, default=2.0, help="RANSAC threshold in pixels (default 2)")
     e.add_argument("--iterations", type=int, default=1000, help="RANSAC iterations (default 1000)")
     e.add_argument("--out", type=Path, help="output folder (default out/vo/SEQUENCE-BACKEND)")
@@ -636,26 +904,49 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rounds", type=int, default=5, help="alternating rounds (default 5)")
     b.add_argument("--json", type=Path, default=Path("out/bench_postprocess.json"))
     b.set_defaults(func=cmd_bench_postprocess)
-    b = bench.add_parser("softmax", help="softmax placement ps / ps-sparse / dpu: stage times, serial and "
-                                         "streamed FPS, matches between frames (the paper's Tables II and III)")
-    b.add_argument("--frames", type=Path, nargs="+", required=True,
-                   help="folder(s) of consecutive frames; each size runs on the folder whose aspect ratio fits "
-                        "it best (TUM frames for 4:3, KITTI for the wide sizes)")
-    b.add_argument("--backend", choices=("int8", "dpu", "onnx", "torch"), default="int8",
-                   help="int8: DPU emulation (default); dpu: the board; onnx/torch: FP32 (no placement dpu)")
-    b.add_argument("--model", type=Path, help="int8: the QDQ model, re-targeted to each size (default: the "
-                                              "cached 480x640 one); others: a path that may hold {height}, {width}")
+    b = bench.add_parser(
+        "softmax",
+        help="softmax placement ps / ps-sparse / ps-int8: stage times, serial and "
+        "streamed FPS, matches between frames (the paper's Tables II and III)",
+    )
+    b.add_argument(
+        "--frames",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="folder(s) of consecutive frames; each size runs on the folder whose aspect ratio fits "
+        "it best (TUM frames for 4:3, KITTI for the wide sizes)",
+    )
+    b.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="int8",
+        help="int8: DPU emulation (default); dpu: the board; onnx/torch: FP32 (no placement ps-int8)",
+    )
+    b.add_argument(
+        "--model",
+        type=Path,
+        help="int8: the QDQ model, re-targeted to each size (default: the "
+        "cached 480x640 one); others: a path that may hold {height}, {width}",
+    )
     b.add_argument("--weights", type=Path)
-    b.add_argument("--sizes", type=_size, nargs="+",
-                   help="HxW input sizes (default: the paper's six; cropped to multiples of 8 as run)")
-    b.add_argument("--placements", nargs="+", choices=("ps", "ps-sparse", "dpu"), default=["ps", "ps-sparse", "dpu"])
+    b.add_argument(
+        "--sizes",
+        type=_size,
+        nargs="+",
+        help="HxW input sizes (default: the paper's six; cropped to multiples of 8 as run)",
+    )
+    b.add_argument("--placements", nargs="+", choices=PER_FRAME_PLACEMENTS, default=list(PLACEMENTS))
     b.add_argument("--rounds", type=int, default=5, help="alternating serial/streamed rounds (default 5)")
     b.add_argument("--warmup", type=int, default=1, help="untimed frames per placement first (default 1)")
     b.add_argument("--threads", type=int, help="backend intra-op threads (default: all cores but one)")
     b.add_argument("--max-frames", type=int, default=20, help="frames read per folder (default 20)")
-    b.add_argument("--pace", help="replay the backend's outputs at a fixed stage time: 'paper' (the paper's DPU "
-                                  "frame time at each size) or milliseconds; shows streaming at the board's ratio "
-                                  "of stage times")
+    b.add_argument(
+        "--pace",
+        help="replay the backend's outputs at a fixed stage time: 'paper' (the paper's DPU "
+        "frame time at each size) or milliseconds; shows streaming at the board's ratio "
+        "of stage times",
+    )
     b.add_argument("--json", type=Path, default=Path("out/bench_softmax.json"), help="also writes the .md table")
     b.add_argument("--plot", type=Path)
     b.set_defaults(func=cmd_bench_softmax)

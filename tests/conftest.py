@@ -1,5 +1,7 @@
 """Shared fixtures: the real default weights, real images, real network outputs (computed once), and the fake
 board (tests/fakes: pynq_dpu, vart and xir built from the real sources, docs/TOOLCHAIN.md)."""
+
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -7,6 +9,14 @@ import numpy as np
 import pytest
 
 FAKES = Path(__file__).parent / "fakes"
+
+
+def requires(*modules: str):
+    """Skip a test where one of ``modules`` (an extra's package) is not installed, e.g. in a board-like env."""
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    return pytest.mark.skipif(bool(missing), reason=f"needs {', '.join(missing)}, which is not installed here")
+
+
 DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
 BOAT = DATA / "boat_gf"
 TUM = sorted((DATA / "tum_fr2_desk").glob("*.png"))
@@ -14,6 +24,7 @@ TUM = sorted((DATA / "tum_fr2_desk").glob("*.png"))
 
 @pytest.fixture(scope="session")
 def weights_path():
+    pytest.importorskip("torch", reason="the weights need the host extras (torch)")
     from superpoint_dpu.models.weights import default_weights_path
 
     return default_weights_path()
@@ -26,14 +37,22 @@ def torch_backend(weights_path):
     return TorchBackend(weights_path)
 
 
-@pytest.fixture(scope="session")
-def real_outputs(torch_backend):
-    """NHWC float heads of the network on two TUM frames (480x640) and a boat crop (200x296)."""
-    from superpoint_dpu.runtime.preprocess import float_input, preprocess
-    from superpoint_dpu.runtime.io import read_image
+GOLDEN = Path(__file__).parent / "data" / "golden_heads.npz"
 
-    images = [read_image(TUM[0]), read_image(TUM[2]), read_image(BOAT / "1.png")[240:440, 300:596]]
-    return [torch_backend.run(float_input(preprocess(im).image)) for im in images]
+
+@pytest.fixture(scope="session")
+def real_outputs():
+    """NHWC float heads of the default weights on two TUM frames (240x320) and a boat crop (200x296), from
+    tests/data/golden_heads.npz (made by tests/data/make_golden_heads.py): no torch needed."""
+    with np.load(GOLDEN) as golden:
+        return [
+            {
+                "semi": golden[f"{name}_semi"].astype(np.float32),
+                "desc": golden[f"{name}_desc"].astype(np.float32)
+                * np.float32(2.0 ** -int(golden[f"{name}_desc_fix_point"])),
+            }
+            for name in ("tum1", "tum3", "boat_crop")
+        ]
 
 
 @pytest.fixture(scope="session")
@@ -50,6 +69,8 @@ INT8_SIZE = (120, 160)
 @pytest.fixture(scope="session")
 def int8_model(tmp_path_factory, weights_path):
     """The PtqReport of an INT8 QDQ model quantised once per session at 120x160 on the bundled TUM frames."""
+    for module in ("onnx", "onnxruntime", "quark"):
+        pytest.importorskip(module, reason="the INT8 model needs the host extras (onnx, onnxruntime, amd-quark)")
     from superpoint_dpu.quantize.ptq import quantize_superpoint
 
     out = tmp_path_factory.mktemp("int8") / "sp_int8.onnx"
@@ -58,7 +79,7 @@ def int8_model(tmp_path_factory, weights_path):
 
 def quantized(array: np.ndarray, fix_point: int) -> np.ndarray:
     """int8 version of a float tensor on the 2^-fix_point grid (half up, saturated)."""
-    return np.clip(np.floor(array * 2.0 ** fix_point + 0.5), -128, 127).astype(np.int8)
+    return np.clip(np.floor(array * 2.0**fix_point + 0.5), -128, 127).astype(np.int8)
 
 
 def heavy_imports(modules, heavy) -> list:
@@ -66,10 +87,12 @@ def heavy_imports(modules, heavy) -> list:
     import subprocess
     import sys
 
-    code = ("import importlib, sys\n"
-            f"for name in {list(modules)!r}:\n"
-            "    importlib.import_module(name)\n"
-            f"print(','.join(m for m in {list(heavy)!r} if m in sys.modules))")
+    code = (
+        "import importlib, sys\n"
+        f"for name in {list(modules)!r}:\n"
+        "    importlib.import_module(name)\n"
+        f"print(','.join(m for m in {list(heavy)!r} if m in sys.modules))"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return [m for m in proc.stdout.strip().split(",") if m]

@@ -1,14 +1,18 @@
 """ONNX export and the onnxruntime backend against PyTorch; bad model files."""
-import numpy as np
-import onnx
-import pytest
-import torch
 
+import numpy as np
+import pytest
+
+pytest.importorskip("onnx", reason="needs the host or dev extras")
+pytest.importorskip("torch", reason="needs the host or dev extras")
+import onnx
+import torch
 from conftest import TUM
+
+from superpoint_dpu.core.errors import BackendError, ImageError, ModelError
+from superpoint_dpu.core.io import read_image
 from superpoint_dpu.models.export import export_onnx
 from superpoint_dpu.runtime.backends import OnnxBackend, make_backend
-from superpoint_dpu.runtime.errors import BackendError, ImageError, ModelError
-from superpoint_dpu.runtime.io import read_image
 from superpoint_dpu.runtime.pipeline import SuperPoint
 from superpoint_dpu.runtime.preprocess import float_input, preprocess
 

@@ -1,13 +1,14 @@
 """board-check on the fake board: the full report, bit-exactness against the emulation, a one-LSB perturbation
 found and named, and the offline --compare of a recording."""
+
 import json
 
 import numpy as np
 import pytest
-
 from conftest import INT8_SIZE
-from superpoint_dpu.cli import main
 from xmodel_factory import write_superpoint_xmodel
+
+from superpoint_dpu.cli import main
 
 H, W = INT8_SIZE
 
@@ -20,16 +21,39 @@ def board(fakes, int8_model, tmp_path, monkeypatch):
     pynq_dpu, vart = fakes
     monkeypatch.setenv("FAKE_VART_INT8_MODEL", str(int8_model.model))
     emu = EmulationBackend(int8_model.model)
-    xmodel = write_superpoint_xmodel(tmp_path / "superpoint_kv260.xmodel", h=H, w=W, swap=True, softmax_fix_point=7,
-                                     input_fix_point=emu.input.fix_point,
-                                     fix_points={65: emu.outputs["semi"].fix_point, 256: emu.outputs["desc"].fix_point})
+    xmodel = write_superpoint_xmodel(
+        tmp_path / "superpoint_kv260.xmodel",
+        h=H,
+        w=W,
+        swap=True,
+        softmax_fix_point=7,
+        input_fix_point=emu.input.fix_point,
+        fix_points={65: emu.outputs["semi"].fix_point, 256: emu.outputs["desc"].fix_point},
+    )
     return vart, xmodel, int8_model.model
 
 
 def _check(tmp_path, xmodel, int8, *extra):
-    return main(["board-check", "--xmodel", str(xmodel), "--int8", str(int8), "--max-frames", "4", "--rounds", "1",
-                 "--min-pass-s", "0.01", "--json", str(tmp_path / "report.json"), "--record",
-                 str(tmp_path / "outputs.npz"), *extra])
+    return main(
+        [
+            "board-check",
+            "--xmodel",
+            str(xmodel),
+            "--int8",
+            str(int8),
+            "--max-frames",
+            "4",
+            "--rounds",
+            "1",
+            "--min-pass-s",
+            "0.01",
+            "--json",
+            str(tmp_path / "report.json"),
+            "--record",
+            str(tmp_path / "outputs.npz"),
+            *extra,
+        ]
+    )
 
 
 def test_board_check_prints_the_full_report_and_the_emulated_dpu_is_identical(board, tmp_path, capsys):
@@ -40,12 +64,12 @@ def test_board_check_prints_the_full_report_and_the_emulated_dpu_is_identical(bo
     assert "fingerprint checked against the kv260 overlay" in out and "3 runners on 3 threads" in out
     assert "outputs identical to one runner's" in out
     assert "  semi  identical (78000 bytes)" in out and "  desc  identical (307200 bytes)" in out
-    for placement in ("ps", "ps-sparse", "dpu"):
+    for placement in ("ps", "ps-sparse", "ps-int8"):
         assert any(line.startswith(f"{placement} ") for line in out.splitlines()), out
     assert "paper, KV260 160x120: PS softmax 119.2 FPS" in out
     report = json.loads((tmp_path / "report.json").read_text())
     assert [d["identical"] for d in report["comparison"]] == [True, True] and report["threaded_identical"]
-    assert set(report["placements"]) == {"ps", "ps-sparse", "dpu"} and report["environment"]["numpy"]
+    assert set(report["placements"]) == {"ps", "ps-sparse", "ps-int8"} and report["environment"]["numpy"]
     with np.load(tmp_path / "outputs.npz") as rec:
         assert rec["input"].shape == (4, H, W, 1) and rec["semi"].dtype == np.int8
         assert rec["desc"].shape == (4, H // 8, W // 8, 256)
@@ -72,7 +96,6 @@ def test_board_check_refuses_what_would_abort_on_the_board(board, tmp_path, caps
     wrong = write_superpoint_xmodel(tmp_path / "vai30.xmodel", h=H, w=W, fingerprint=FP_30)
     assert main(["board-check", "--xmodel", str(wrong)]) == 2
     assert "0x101000056010407" in capsys.readouterr().err and vart.created == []
-
 
 
 def test_off_the_board_it_says_what_to_run_instead(tmp_path, capsys, monkeypatch):

@@ -1,11 +1,12 @@
 """The command line, end to end, on the shipped data."""
+
 import json
 import subprocess
 import sys
 
 import pytest
+from conftest import BOAT, TUM, requires
 
-from conftest import BOAT, TUM
 from superpoint_dpu.cli import main
 
 
@@ -15,16 +16,34 @@ def test_weights_command(capsys, weights_path):
     assert "layout:  open" in out and "929ecbd4" in out and "folded to 1" in out
 
 
+@requires("torch")
 def test_detect_writes_json_and_plot(tmp_path, capsys):
     out_json, plot = tmp_path / "k.json", tmp_path / "k.png"
-    assert main(["detect", str(TUM[0]), "--softmax", "ps-sparse", "--max-keypoints", "200", "--descriptors",
-                 "--json", str(out_json), "--plot", str(plot)]) == 0
+    assert (
+        main(
+            [
+                "detect",
+                str(TUM[0]),
+                "--softmax",
+                "ps-sparse",
+                "--max-keypoints",
+                "200",
+                "--descriptors",
+                "--json",
+                str(out_json),
+                "--plot",
+                str(plot),
+            ]
+        )
+        == 0
+    )
     data = json.loads(out_json.read_text())
     assert len(data) == 1 and data[0]["height"] == 480 and data[0]["width"] == 640
     assert len(data[0]["keypoints"]) == 200 == len(data[0]["scores"]) == len(data[0]["descriptors"])
     assert len(data[0]["descriptors"][0]) == 256 and plot.stat().st_size > 1000
 
 
+@requires("torch")
 def test_export_and_detect_with_onnx_model(tmp_path, capsys):
     model = tmp_path / "m.onnx"
     assert main(["export", "--height", "480", "--width", "640", "--out", str(model)]) == 0
@@ -33,14 +52,30 @@ def test_export_and_detect_with_onnx_model(tmp_path, capsys):
     assert "keypoints (onnx" in capsys.readouterr().out
 
 
+@requires("torch")
 def test_match_with_homography(tmp_path, capsys):
     out_json = tmp_path / "m.json"
-    assert main(["match", str(BOAT / "1.png"), str(BOAT / "2.png"), "--homography", str(BOAT / "H_1_2"),
-                 "--json", str(out_json), "--plot", str(tmp_path / "m.png")]) == 0
+    assert (
+        main(
+            [
+                "match",
+                str(BOAT / "1.png"),
+                str(BOAT / "2.png"),
+                "--homography",
+                str(BOAT / "H_1_2"),
+                "--json",
+                str(out_json),
+                "--plot",
+                str(tmp_path / "m.png"),
+            ]
+        )
+        == 0
+    )
     data = json.loads(out_json.read_text())
     assert data["precision@3px"] >= 0.7 and len(data["matches"]) == len(data["points1"])
 
 
+@requires("torch")
 def test_demo_prints_table_and_writes_png(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -50,20 +85,42 @@ def test_demo_prints_table_and_writes_png(tmp_path, capsys):
     assert (tmp_path / "matches.png").stat().st_size > 10000
 
 
+@requires("torch")
 def test_bench_postprocess_runs_and_reports_ratios(tmp_path, capsys):
     out_json = tmp_path / "b.json"
-    assert main(["bench", "postprocess", "--height", "240", "--width", "320", "--repeats", "2", "--rounds", "1",
-                 "--json", str(out_json)]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "postprocess",
+                "--height",
+                "240",
+                "--width",
+                "320",
+                "--repeats",
+                "2",
+                "--rounds",
+                "1",
+                "--json",
+                str(out_json),
+            ]
+        )
+        == 0
+    )
     data = json.loads(out_json.read_text())
     assert set(data["speedup"]) == {"ps", "ps-sparse"} and all(data["identical"].values())
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["detect", "/nonexistent.png"], "does not exist"),
-    (["detect", str(TUM[0]), "--weights", "/nonexistent.pth"], "does not exist"),
-    (["match", str(TUM[0]), str(TUM[1]), "--homography", "/nonexistent"], "cannot read a homography"),
-    (["detect", str(TUM[0]), "--threshold", "2"], "threshold"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["detect", "/nonexistent.png"], "does not exist"),
+        (["detect", str(TUM[0]), "--weights", "/nonexistent.pth"], "does not exist"),
+        (["match", str(TUM[0]), str(TUM[1]), "--homography", "/nonexistent"], "cannot read a homography"),
+        (["detect", str(TUM[0]), "--threshold", "2"], "threshold"),
+    ],
+)
+@requires("torch")
 def test_user_errors_exit_2_with_a_message(capsys, argv, message):
     assert main(argv) == 2
     err = capsys.readouterr().err

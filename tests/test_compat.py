@@ -1,18 +1,27 @@
 """Code that the Vitis AI 2.5 docker runs (Python 3.7, PyTorch 1.10) must stay 3.7-compatible."""
+
 import subprocess
 import sys
 from pathlib import Path
 
+from conftest import requires
+
 ROOT = Path(__file__).resolve().parents[1]
-DOCKER_SIDE = [ROOT / "models", ROOT / "runtime" / "errors.py", ROOT / "runtime" / "__init__.py", ROOT / "runtime" / "lazy.py",
-               ROOT / "superpoint_dpu" / "__init__.py", ROOT / "quantize" / "vitis.py"]
+DOCKER_SIDE = [
+    ROOT / "models",
+    ROOT / "runtime" / "errors.py",
+    ROOT / "runtime" / "__init__.py",
+    ROOT / "runtime" / "lazy.py",
+    ROOT / "superpoint_dpu" / "__init__.py",
+    ROOT / "quantize" / "vitis.py",
+]
 
 
+@requires("vermin")
 def test_docker_side_code_parses_on_python_3_7():
     vermin = Path(sys.executable).parent / "vermin"
     assert vermin.exists(), "vermin is part of the [dev] extra"
-    cmd = [str(vermin), "--target=3.7-", "--violations", "--no-tips", "--eval-annotations",
-           *map(str, DOCKER_SIDE)]
+    cmd = [str(vermin), "--target=3.7-", "--violations", "--no-tips", "--eval-annotations", *map(str, DOCKER_SIDE)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
@@ -23,8 +32,12 @@ HEAVY = ("torch", "onnx", "onnxruntime", "matplotlib", "evo", "brevitas", "onnxr
 
 def test_board_side_modules_import_nothing_heavy():
     """Every module the board may load imports numpy/OpenCV/protobuf only; the rest is imported where used."""
-    modules = [f"superpoint_dpu.{folder}.{path.stem}" for folder in BOARD_SIDE
-               for path in sorted((ROOT / folder).glob("*.py")) if path.stem != "__init__"]
+    modules = [
+        f"superpoint_dpu.{folder}.{path.stem}"
+        for folder in BOARD_SIDE
+        for path in sorted((ROOT / folder).glob("*.py"))
+        if path.stem != "__init__"
+    ]
     from conftest import heavy_imports
 
     assert len(modules) > 30 and heavy_imports(modules, HEAVY) == []

@@ -4,6 +4,7 @@ vai_c_xir cannot run here, so a fake one (a script first on PATH) records its ar
 chosen xmodel to <out_dir>/<name>.xmodel with meta.json and md5sum.txt beside it, as the real one writes them.
 The copied files are real Vitis AI builds (data/xmodels) or a built SuperPoint look-alike.
 """
+
 import json
 import os
 import stat
@@ -11,14 +12,24 @@ import sys
 from pathlib import Path
 
 import pytest
+from xmodel_factory import FP_25, FP_30, write_superpoint_xmodel
 
 from superpoint_dpu.compile import vai_c
-from superpoint_dpu.compile.inspect_xmodel import B4096_FINGERPRINTS, BOARDS
-from superpoint_dpu.compile.vai_c import (ARCH_DIR, CompiledModelRejectedError, CompileError, CompilerFailedError,
-                                          CompilerNotFoundError, arch_fingerprint, arch_path, compile_command,
-                                          compile_xmodel, format_command)
-from superpoint_dpu.runtime.errors import ConfigError, SuperPointDpuError, XModelError
-from xmodel_factory import FP_25, FP_30, write_superpoint_xmodel
+from superpoint_dpu.compile.inspect_xmodel import BOARDS
+from superpoint_dpu.compile.vai_c import (
+    CompiledModelRejectedError,
+    CompileError,
+    CompilerFailedError,
+    CompilerNotFoundError,
+    arch_dir,
+    arch_fingerprint,
+    arch_path,
+    compile_command,
+    compile_xmodel,
+    format_command,
+)
+from superpoint_dpu.core.errors import ConfigError, SuperPointDpuError, XModelError
+from superpoint_dpu.overlays.boards import B4096_FINGERPRINTS
 
 XMODELS = Path(__file__).parent.parent / "data" / "xmodels"
 TF2_25 = XMODELS / "tf2_custom_op_vai25_kv260.xmodel"
@@ -98,6 +109,12 @@ def no_compiler(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(empty))
 
 
+@pytest.fixture(autouse=True)
+def own_cache(monkeypatch, tmp_path):
+    """The arch files are written into the artifact cache: a fresh one per test."""
+    monkeypatch.setenv("SUPERPOINT_DPU_CACHE", str(tmp_path / "cache"))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Arch files and the command
 
@@ -106,17 +123,24 @@ def no_compiler(tmp_path, monkeypatch):
 @pytest.mark.parametrize("board", BOARD_NAMES)
 def test_arch_files_hold_the_fingerprint_of_their_version(board, vai):
     path = arch_path(board, vai)
-    assert path == ARCH_DIR / f"{board}_vai{vai}.json"
+    assert path == arch_dir() / f"{board}_vai{vai}.json"
     assert json.loads(path.read_text()) == {"fingerprint": f"0x{B4096_FINGERPRINTS[vai]:x}"}
     assert arch_fingerprint(path) == BOARDS[board].expected_fingerprint(vai)
 
 
-def test_arch_files_are_exactly_one_per_board_and_version():
-    assert sorted(p.name for p in ARCH_DIR.iterdir()) == sorted(
-        f"{b}_vai{v}.json" for b in BOARD_NAMES for v in B4096_FINGERPRINTS)
+def test_arch_files_are_written_from_the_board_table_and_repaired():
+    for b in BOARD_NAMES:
+        for v in B4096_FINGERPRINTS:
+            arch_path(b, v)
+    assert sorted(p.name for p in arch_dir().iterdir()) == sorted(
+        f"{b}_vai{v}.json" for b in BOARD_NAMES for v in B4096_FINGERPRINTS
+    )
+    (arch_dir() / "kv260_vai2.5.json").write_text('{"fingerprint": "0x1"}')  # a stale or edited file
+    assert arch_fingerprint(arch_path("kv260")) == BOARDS["kv260"].expected_fingerprint("2.5")
     assert arch_fingerprint(arch_path("kv260")) == 0x101000016010407
-    assert arch_fingerprint(arch_path("zcu104", "3.0")) == arch_fingerprint(arch_path("kr260", "3.5")) \
-        == 0x101000056010407
+    assert (
+        arch_fingerprint(arch_path("zcu104", "3.0")) == arch_fingerprint(arch_path("kr260", "3.5")) == 0x101000056010407
+    )
     assert arch_path("KV260", "2.5.0") == arch_path("kv260", "2.5")
 
 
@@ -133,11 +157,21 @@ def test_unknown_board_version_or_name_is_refused():
 @pytest.mark.parametrize("board", BOARD_NAMES)
 def test_compile_command_for_each_board(board):
     command = compile_command("quantized/SuperPoint_int.xmodel", board, "2.5", "build/compiled")
-    arch = str(ARCH_DIR / f"{board}_vai2.5.json")
-    assert command == ["vai_c_xir", "-x", "quantized/SuperPoint_int.xmodel", "-a", arch, "-o", "build/compiled",
-                       "-n", "superpoint"]
-    assert format_command(command) == (f"vai_c_xir -x quantized/SuperPoint_int.xmodel -a {arch} "
-                                       "-o build/compiled -n superpoint")
+    arch = str(arch_dir() / f"{board}_vai2.5.json")
+    assert command == [
+        "vai_c_xir",
+        "-x",
+        "quantized/SuperPoint_int.xmodel",
+        "-a",
+        arch,
+        "-o",
+        "build/compiled",
+        "-n",
+        "superpoint",
+    ]
+    assert format_command(command) == (
+        f"vai_c_xir -x quantized/SuperPoint_int.xmodel -a {arch} -o build/compiled -n superpoint"
+    )
     print(format_command(command))
 
 
@@ -160,7 +194,7 @@ def test_dry_run_never_calls_the_compiler(fake, tmp_path):
 
 def test_dry_run_works_without_the_compiler(no_compiler, tmp_path):
     result = compile_xmodel(QUANTISED, "kv260", out_dir=tmp_path / "out", dry_run=True)
-    assert result.command[0] == "vai_c_xir" and result.command[4] == str(ARCH_DIR / "kv260_vai2.5.json")
+    assert result.command[0] == "vai_c_xir" and result.command[4] == str(arch_dir() / "kv260_vai2.5.json")
 
 
 def test_missing_compiler_gives_the_docker_commands(no_compiler, tmp_path, monkeypatch):
@@ -172,23 +206,29 @@ def test_missing_compiler_gives_the_docker_commands(no_compiler, tmp_path, monke
         compile_xmodel(Path("quantized/SuperPoint_int.xmodel"), "kv260", "2.5", "compiled")
     text = str(info.value)
     assert "vai_c_xir is not on PATH" in text and "Vitis AI docker" in text
-    assert (f'docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v "$PWD":/workspace -v {ARCH_DIR}:/superpoint_dpu_arch:ro -w /workspace '
-            "xilinx/vitis-ai-cpu:2.5 bash") in text
+    assert (
+        f'docker run -it --rm -e UID=$(id -u) -e GID=$(id -g) -v "$PWD":/workspace '
+        f"-v {arch_dir()}:/superpoint_dpu_arch:ro -w /workspace "
+        "xilinx/vitis-ai-cpu:2.5 bash"
+    ) in text
     assert "xilinx/vitis-ai-cpu:2.5 is the image of Vitis AI 2.5" in text
     assert "conda activate vitis-ai-pytorch" in text
-    assert ("vai_c_xir -x quantized/SuperPoint_int.xmodel -a /superpoint_dpu_arch/kv260_vai2.5.json -o compiled "
-            "-n superpoint") in text
+    assert (
+        "vai_c_xir -x quantized/SuperPoint_int.xmodel -a /superpoint_dpu_arch/kv260_vai2.5.json -o compiled "
+        "-n superpoint"
+    ) in text
     assert "superpoint-dpu inspect compiled/superpoint.xmodel --board kv260 --vai 2.5" in text
     assert isinstance(info.value, CompileError) and isinstance(info.value, SuperPointDpuError)
 
 
 def test_docker_commands_mount_folders_outside_the_working_directory(tmp_path):
-    text = vai_c.docker_instructions("/data/q/SuperPoint_int.xmodel", "zcu104", "3.5", "/results/zcu104",
-                                     cwd=tmp_path)
+    text = vai_c.docker_instructions("/data/q/SuperPoint_int.xmodel", "zcu104", "3.5", "/results/zcu104", cwd=tmp_path)
     assert "-v /data/q:/data/q" in text and "-v /results/zcu104:/results/zcu104" in text
     assert "xilinx/vitis-ai-pytorch-cpu:ubuntu2004-3.5.0.306" in text
-    assert ("vai_c_xir -x /data/q/SuperPoint_int.xmodel -a /superpoint_dpu_arch/zcu104_vai3.5.json "
-            "-o /results/zcu104 -n superpoint") in text
+    assert (
+        "vai_c_xir -x /data/q/SuperPoint_int.xmodel -a /superpoint_dpu_arch/zcu104_vai3.5.json "
+        "-o /results/zcu104 -n superpoint"
+    ) in text
 
 
 def test_input_must_be_an_existing_quantised_xmodel(fake, tmp_path):
@@ -284,8 +324,9 @@ def test_the_tf2_build_is_refused_as_not_superpoint_shaped(fake, tmp_path):
     assert "superpoint-dpu inspect" in text
 
 
-@pytest.mark.parametrize("board,vai,fingerprint", [("kv260", "2.5", FP_25), ("zcu104", "3.5", FP_30),
-                                                   ("zcu102", "3.0", FP_30)])
+@pytest.mark.parametrize(
+    "board,vai,fingerprint", [("kv260", "2.5", FP_25), ("zcu104", "3.5", FP_30), ("zcu102", "3.0", FP_30)]
+)
 def test_a_superpoint_shaped_result_is_accepted(fake, tmp_path, board, vai, fingerprint):
     fake.produce(write_superpoint_xmodel(tmp_path / "built.xmodel", fingerprint=fingerprint))
     out = tmp_path / "compiled" / board
@@ -294,8 +335,17 @@ def test_a_superpoint_shaped_result_is_accepted(fake, tmp_path, board, vai, fing
     assert result.output_path == out / "sp_net.xmodel" and result.output_path.is_file()
     assert (out / "meta.json").is_file() and (out / "md5sum.txt").is_file()
     assert result.verdict.semi.shape == (1, 60, 80, 65) and result.verdict.desc.shape == (1, 60, 80, 256)
-    assert result.command == ["vai_c_xir", "-x", str(QUANTISED), "-a", str(ARCH_DIR / f"{board}_vai{vai}.json"),
-                              "-o", str(out), "-n", "sp_net"]
+    assert result.command == [
+        "vai_c_xir",
+        "-x",
+        str(QUANTISED),
+        "-a",
+        str(arch_dir() / f"{board}_vai{vai}.json"),
+        "-o",
+        str(out),
+        "-n",
+        "sp_net",
+    ]
     assert fake.calls() == [result.command[1:]]
     assert "The compiled xmodel is saved to" in result.stdout_tail and "VITIS_AI Compilation" in result.stdout_tail
 
@@ -303,5 +353,7 @@ def test_a_superpoint_shaped_result_is_accepted(fake, tmp_path, board, vai, fing
 def test_the_module_imports_nothing_heavy():
     from conftest import heavy_imports
 
-    assert heavy_imports(["superpoint_dpu.compile.vai_c"],
-                         ("cv2", "torch", "onnx", "onnxruntime", "pynq", "pynq_dpu")) == []
+    assert (
+        heavy_imports(["superpoint_dpu.compile.vai_c"], ("cv2", "torch", "onnx", "onnxruntime", "pynq", "pynq_dpu"))
+        == []
+    )

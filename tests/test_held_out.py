@@ -1,12 +1,21 @@
 """`eval tables`: the tables of docs/HELD_OUT.md from a folder of reports, on synthetic reports with known answers."""
-import json
 
+import json
 
 from superpoint_dpu.cli import main
 from superpoint_dpu.evaluation.held_out import discover, tables
 
-KEYS = ("keypoints", "repeatability", "localisation_error", "homography@1px", "homography@3px", "homography@5px",
-        "MMA@3px", "matching_precision", "matches")
+KEYS = (
+    "keypoints",
+    "repeatability",
+    "localisation_error",
+    "homography@1px",
+    "homography@3px",
+    "homography@5px",
+    "MMA@3px",
+    "matching_precision",
+    "matches",
+)
 
 
 def _entry(h3, prec3, matches):
@@ -25,18 +34,22 @@ def _report(path, configs):
 def test_tables_pair_int8_with_fp32_and_pool_the_sets(tmp_path, capsys):
     for s in ("real", "indoor_v"):
         _report(tmp_path / f"{s}_fp32.json", {"torch ps": [_entry(1.0, 0.8, 100)] * 8})
-        # INT8: H@3 lost on every pair, precision the same, 90 matches of 100 (dpu: 95)
-        _report(tmp_path / f"{s}_ptq.json", {"int8 ps": [_entry(0.0, 0.8, 90)] * 8,
-                                            "int8 dpu": [_entry(1.0, 0.8, 95)] * 8})
+        # INT8: H@3 lost on every pair, precision the same, 90 matches of 100 (ps-int8, which an older report
+        # names dpu: 95)
+        _report(
+            tmp_path / f"{s}_ptq.json", {"int8 ps": [_entry(0.0, 0.8, 90)] * 8, "int8 dpu": [_entry(1.0, 0.8, 95)] * 8}
+        )
         _report(tmp_path / f"{s}_sift.json", {"sift": [_entry(1.0, 0.9, 300)] * 8})
     _report(tmp_path / "outdoor_v_ptq.json", {"int8 ps": [_entry(0.0, 0.8, 90)] * 8})  # no FP32 for this set
     sets, int8, anchors = discover(tmp_path)
     assert sets == ["real", "indoor_v"] and int8 == ["ptq"] and anchors == ["sift"]
     text = tables(tmp_path, {"prec@3": 0.02, "H@3": 0.03})
     assert "| real | PTQ default, `ps` | 0 | 0.500 | 0.500 |" in text and "| indoor_v | SIFT |" in text
-    assert ("| pooled | PTQ default, `ps` | +0.000 [+0.000, +0.000] | 0.000 | within | "
-            "-1.000 [-1.000, -1.000] | 1.000 | outside | 90% [90%, 90%] |") in text
-    assert "| pooled | PTQ default, `dpu` vs `ps` | +0.000 [+0.000, +0.000] | 0.000 | within | +1.000" in text
+    assert (
+        "| pooled | PTQ default, `ps` | +0.000 [+0.000, +0.000] | 0.000 | within | "
+        "-1.000 [-1.000, -1.000] | 1.000 | outside | 90% [90%, 90%] |"
+    ) in text
+    assert "| pooled | PTQ default, `ps-int8` vs `ps` | +0.000 [+0.000, +0.000] | 0.000 | within | +1.000" in text
     assert main(["eval", "tables", str(tmp_path)]) == 0
     assert "verdict" not in capsys.readouterr().out  # no bars given, no verdict column
 

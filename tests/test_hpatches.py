@@ -1,19 +1,26 @@
 """HPatches metrics on cases with known answers, the HPatches-layout loader, and `eval hpatches`."""
+
 import json
 import math
 
 import cv2
 import numpy as np
 import pytest
-
 from conftest import BOAT
-from superpoint_dpu.evaluation.detector_metrics import (aggregate, matching_metrics, pair_metrics, repeatability,
-                                                        shared_top_k, visible)
+
+from superpoint_dpu.core.errors import ConfigError
+from superpoint_dpu.core.io import read_image
+from superpoint_dpu.evaluation.detector_metrics import (
+    aggregate,
+    matching_metrics,
+    pair_metrics,
+    repeatability,
+    shared_top_k,
+    visible,
+)
 from superpoint_dpu.evaluation.homography import read_homography, warp_points
 from superpoint_dpu.evaluation.hpatches import list_pairs, load_pair
 from superpoint_dpu.evaluation.hpatches_eval import evaluate_hpatches, format_report, resolve_size
-from superpoint_dpu.runtime.errors import ConfigError
-from superpoint_dpu.runtime.io import read_image
 from superpoint_dpu.runtime.pipeline import Features, SuperPoint
 
 SHIFT = np.array([[1.0, 0, 5], [0, 1, -2], [0, 0, 1]])
@@ -49,7 +56,7 @@ def test_shift_with_hand_placed_points():
 
 
 def test_counts_are_per_image_and_epsilon_is_inclusive():
-    kp1 = np.array([[0, 0], [2, 0]], float)   # both within 3 px of the single point of image 2
+    kp1 = np.array([[0, 0], [2, 0]], float)  # both within 3 px of the single point of image 2
     kp2 = np.array([[1, 0]], float)
     out = repeatability(kp1, kp2, np.eye(3))
     assert (out["count1"], out["count2"]) == (2, 1)
@@ -101,23 +108,39 @@ def test_pair_metrics_keep_only_shared_points():
     kp1 = np.array([[10, 10], [20, 20], [30, 30], [95, 40]], float)  # the last one leaves image 2 (W = 100)
     kp2 = warp_points(kp1, SHIFT)
     desc = _unit(rng, 4)
-    row = pair_metrics(_features(kp1, descriptors=desc), _features(kp2, descriptors=desc), SHIFT,
-                       (80, 100), (80, 100), top_k=1000)
+    row = pair_metrics(
+        _features(kp1, descriptors=desc), _features(kp2, descriptors=desc), SHIFT, (80, 100), (80, 100), top_k=1000
+    )
     assert (row["keypoints1"], row["keypoints2"]) == (3, 4)  # point 4 of image 2 maps back to x = 95 (inside)
     assert row["repeatability"] == pytest.approx(6 / 7) and row["localisation_error"] == 0.0
     assert row["matches"] == 3 and row["precision@3px"] == 1.0
-    top = pair_metrics(_features(kp1, descriptors=desc), _features(kp2, descriptors=desc), SHIFT,
-                       (80, 100), (80, 100), top_k=2)
+    top = pair_metrics(
+        _features(kp1, descriptors=desc), _features(kp2, descriptors=desc), SHIFT, (80, 100), (80, 100), top_k=2
+    )
     assert (top["keypoints1"], top["keypoints2"], top["repeatability"]) == (2, 2, 1.0)
 
 
 def test_aggregate_pools_precision_and_skips_undefined_localisation():
-    base = {"keypoints1": 10, "keypoints2": 20, "homography@1px": 0.0, "homography@3px": 1.0,
-            "homography@5px": 1.0, "corner_error": 2.0}
-    rows = [dict(base, repeatability=0.5, localisation_error=1.0, matches=10, **{"precision@1px": 0.5,
-                                                                                 "precision@3px": 1.0}),
-            dict(base, repeatability=0.0, localisation_error=float("nan"), matches=30,
-                 **{"precision@1px": 0.0, "precision@3px": 0.0})]
+    base = {
+        "keypoints1": 10,
+        "keypoints2": 20,
+        "homography@1px": 0.0,
+        "homography@3px": 1.0,
+        "homography@5px": 1.0,
+        "corner_error": 2.0,
+    }
+    rows = [
+        dict(
+            base, repeatability=0.5, localisation_error=1.0, matches=10, **{"precision@1px": 0.5, "precision@3px": 1.0}
+        ),
+        dict(
+            base,
+            repeatability=0.0,
+            localisation_error=float("nan"),
+            matches=30,
+            **{"precision@1px": 0.0, "precision@3px": 0.0},
+        ),
+    ]
     m = aggregate(rows)
     assert m["repeatability"] == 0.25 and m["localisation_error"] == 1.0 and m["pairs"] == 2
     assert m["MMA@3px"] == 0.5 and m["matching_precision"] == pytest.approx(10 / 40)
@@ -155,9 +178,10 @@ def _layout(tmp_path):
     image = read_image(BOAT / "1.png")
     dx, dy = 16, 8
     first = image[200:440, 250:570]
-    for name, second, h in (("v_shift", image[200 + dy:440 + dy, 250 + dx:570 + dx],
-                             np.array([[1.0, 0, -dx], [0, 1, -dy], [0, 0, 1]])),
-                            ("i_same", first, np.eye(3))):
+    for name, second, h in (
+        ("v_shift", image[200 + dy : 440 + dy, 250 + dx : 570 + dx], np.array([[1.0, 0, -dx], [0, 1, -dy], [0, 0, 1]])),
+        ("i_same", first, np.eye(3)),
+    ):
         folder = tmp_path / name
         folder.mkdir(parents=True)
         cv2.imwrite(str(folder / "1.png"), first)
@@ -243,8 +267,15 @@ def _sequences(tmp_path):
 
     photo = read_image(BOAT / "1.png")
     cv2.imwrite(str(tmp_path / "boat.png"), photo)
-    make_pairs([tmp_path / "boat.png"], tmp_path / "pairs", per_image=3, seed=0, size=(240, 320),
-               kinds=("viewpoint", "illumination"), progress=False)
+    make_pairs(
+        [tmp_path / "boat.png"],
+        tmp_path / "pairs",
+        per_image=3,
+        seed=0,
+        size=(240, 320),
+        kinds=("viewpoint", "illumination"),
+        progress=False,
+    )
     return tmp_path / "pairs"
 
 

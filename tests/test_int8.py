@@ -1,22 +1,27 @@
 """INT8: deployable form, amd-quark XINT8 PTQ, the DPU-contract emulation backend, placements, fidelity."""
+
 import math
 
 import numpy as np
-import onnx
 import pytest
+
+pytest.importorskip("onnx", reason="needs the host or dev extras")
+pytest.importorskip("torch", reason="needs the host or dev extras")
+import onnx
 import torch
+from conftest import BOAT, DATA, TUM
 from onnx import numpy_helper
 
-from conftest import BOAT, DATA, TUM
+from superpoint_dpu.core.contract import PostprocessConfig
+from superpoint_dpu.core.errors import BackendError, ModelError, SuperPointDpuError
+from superpoint_dpu.core.io import read_image
 from superpoint_dpu.models.deployable import deployable, max_relative_difference
 from superpoint_dpu.models.superpoint import MagicLeapSuperPoint
 from superpoint_dpu.quantize.calibration import CalibrationError, CalibrationReader, load_calibration_set
-from superpoint_dpu.quantize.ptq import PtqConfig, QuantizationError, check_dpu_quantization, quantize_superpoint
+from superpoint_dpu.quantize.ptq import QuantizationError, check_dpu_quantization, quantize_superpoint
 from superpoint_dpu.runtime.emulation import EmulationBackend, with_dpu_rounding
-from superpoint_dpu.runtime.errors import BackendError, ModelError, SuperPointDpuError
-from superpoint_dpu.runtime.io import read_image
 from superpoint_dpu.runtime.pipeline import SuperPoint
-from superpoint_dpu.runtime.postprocess import PostprocessConfig, postprocess
+from superpoint_dpu.runtime.postprocess import postprocess
 from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess, quantize_input
 
 H, W = 120, 160
@@ -60,24 +65,27 @@ def test_check_rejects_non_power_of_two_scales(int8_model):
 
 
 def test_emulation_backend_presents_the_dpu_contract(int8_model):
-    backend = EmulationBackend(int8_model.model, softmax_in_model=True)
+    backend = EmulationBackend(int8_model.model)
     assert backend.input.dtype == "int8" and backend.input.shape == (1, H, W, 1)
     assert backend.outputs["semi"].shape == (1, H // 8, W // 8, 65)
     assert backend.outputs["desc"].shape == (1, H // 8, W // 8, 256)
-    assert backend.outputs["prob"].fix_point == 7
+    assert set(backend.outputs) == {"semi", "desc"} and backend.softmax.fix_point_out == 7
     fps = {t.name: t.fix_point for t in int8_model.tensors}
     assert backend.input.fix_point == fps["image"]
     image, _ = fit_to_size(read_image(BOAT / "1.png"), H, W)
     out = backend.run(quantize_input(preprocess(image).image, backend.input.fix_point))
-    for role in ("semi", "desc", "prob"):
+    assert set(out) == {"semi", "desc"}
+    for role in ("semi", "desc"):
         assert out[role].dtype == np.int8 and out[role].shape == backend.outputs[role].shape
         assert out[role].flags.c_contiguous
+    prob = backend.softmax(out["semi"])
+    assert prob.dtype == np.int8 and prob.shape == out["semi"].shape
     with pytest.raises(BackendError, match="int8 NHWC"):
         backend.run(np.zeros((1, H, W, 1), np.float32))
 
 
-def test_dpu_placement_is_on_the_2_to_minus_7_grid(int8_model):
-    sp = SuperPoint(EmulationBackend(int8_model.model, softmax_in_model=True), softmax="dpu")
+def test_ps_int8_placement_is_on_the_2_to_minus_7_grid(int8_model):
+    sp = SuperPoint(EmulationBackend(int8_model.model), softmax="ps-int8")
     image, _ = fit_to_size(read_image(BOAT / "1.png"), H, W)
     feats = sp.detect(image)
     assert len(feats) > 10
@@ -115,7 +123,10 @@ def test_dpu_rounding_rewrite_changes_only_the_rounding(int8_model):
             del node.input[1]
     image, _ = fit_to_size(read_image(BOAT / "2.png"), H, W)
     x = {"image": (quantize_input(preprocess(image).image, 7).astype(np.float32) / 128).reshape(1, 1, H, W)}
-    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, x)
+
+    def run(m):
+        return ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, x)
+
     for a, b in zip(run(even), run(model)):
         np.testing.assert_array_equal(a, b)
     # and with the DPU's half-up rounding the codes differ somewhere (ties do occur)
@@ -150,8 +161,9 @@ def test_calibration_reader_and_bad_folders(tmp_path):
 
 def test_quantize_refuses_a_model_of_another_size(tmp_path, int8_model):
     with pytest.raises(QuantizationError, match="120x160"):
-        quantize_superpoint([DATA / "tum_fr2_desk"], 64, 80, tmp_path / "x.onnx", fp32_path=int8_model.fp32_model,
-                            progress=False)
+        quantize_superpoint(
+            [DATA / "tum_fr2_desk"], 64, 80, tmp_path / "x.onnx", fp32_path=int8_model.fp32_model, progress=False
+        )
 
 
 def test_emulation_refuses_models_that_are_not_int8_superpoint(tmp_path, int8_model):
@@ -173,21 +185,27 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
     from superpoint_dpu.evaluation.fidelity import fidelity, format_report
     from superpoint_dpu.evaluation.hpatches import load_pairs
 
-    report = fidelity(int8_model.fp32_model, int8_model.model, pairs=list(load_pairs(BOAT, (H, W))),
-                      sensitivity_images=1, progress=False, bars={"prec@3": 0.02, "H@3": 0.03})
-    assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 dpu"}
+    report = fidelity(
+        int8_model.fp32_model,
+        int8_model.model,
+        pairs=list(load_pairs(BOAT, (H, W))),
+        sensitivity_images=1,
+        progress=False,
+        bars={"prec@3": 0.02, "H@3": 0.03},
+    )
+    assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 ps-int8"}
     paired = {(d["b"], d["metric"]): d for d in report.paired}
     assert len(paired) == 9 and paired["int8 ps", "prec@3"]["sequences"] == 1
     assert paired["int8 ps", "H@3"]["verdict"] in ("within", "outside", "undecided")
     assert paired["int8 ps", "matches"]["bar"] is None
     assert report.pairs["int8 ps"] == report.pairs["int8 ps-sparse"]
     # INT8 keeps the matching precision of FP32 on the shipped pair (measured: 0.854 vs 0.796 at 120x160)
-    for placement in ("int8 ps", "int8 dpu"):
+    for placement in ("int8 ps", "int8 ps-int8"):
         assert report.pairs[placement]["precision@3px"] >= report.pairs["fp32"]["precision@3px"] - 0.05
     assert -5 < report.tensors["semi"]["sqnr_db"] < 60
     assert report.sensitivity and {"tensor", "sqnr_semi_db", "desc_cosine"} <= set(report.sensitivity[0])
     text = format_report(report)
-    assert "int8 dpu" in text and "most harmful" in text and "int8 ps vs fp32: prec@3" in text
+    assert "int8 ps-int8" in text and "most harmful" in text and "int8 ps vs fp32: prec@3" in text
 
 
 def test_fidelity_noise_repeats_perturb_by_one_grey_level(int8_model):
@@ -241,10 +259,10 @@ def test_the_input_rounding_is_the_quantizers_and_any_rule_agrees_on_pixels():
     """vai_q_pytorch's DPU quantizer rounds the network input half up, like every activation (torchquantizer.py@v2.5
     l. 130-136: method 2; method 3, std::round, is for parameters only; docs/TOOLCHAIN.md, "DPU numerics"). For
     the non-negative pixel values the two rules give the same codes, so quantize_input is right either way."""
-    from superpoint_dpu.runtime.fixed_point import float2fix
+    from superpoint_dpu.core.fixed_point import float2fix
 
     pixels = (np.arange(256, dtype=np.float32) / 255.0).reshape(16, 16)
     for fp in range(-2, 9):
         half_up = quantize_input(pixels, fp)[0, ..., 0]
         assert np.array_equal(half_up, float2fix(pixels, fp, 8, "STD_ROUND"))
-        assert np.array_equal(half_up, np.clip(np.floor(pixels * np.float32(2.0 ** fp) + 0.5), -128, 127))
+        assert np.array_equal(half_up, np.clip(np.floor(pixels * np.float32(2.0**fp) + 0.5), -128, 127))

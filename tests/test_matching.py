@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
-
 from conftest import BOAT
+
 from superpoint_dpu.evaluation.homography import HomographyError, match_precision, read_homography, warp_points
-from superpoint_dpu.evaluation.matching import match_descriptors
+from superpoint_dpu.runtime.matching import match_descriptors
 
 
 def _unit(x):

@@ -1,14 +1,16 @@
 """Every notebook runs top to bottom on the PC path (INT8 emulation), and on a fake board (tests/fakes on the
 kernel's path: pynq_dpu + vart + xir built from the real sources, docs/TOOLCHAIN.md) it takes the DPU backend."""
+
 import os
 import sys
 from pathlib import Path
 
 import nbformat
 import pytest
-from nbclient import NotebookClient
 
+pytest.importorskip("nbclient", reason="needs the host or dev extras")
 from conftest import INT8_SIZE
+from nbclient import NotebookClient
 from xmodel_factory import write_superpoint_xmodel
 
 ROOT = Path(__file__).parent.parent
@@ -62,9 +64,14 @@ def test_notebook_takes_the_dpu_on_a_fake_board(path, pc_path, monkeypatch, int8
 
     emu = EmulationBackend(int8_model.model)
     xmodel = write_superpoint_xmodel(
-        pc_path / "superpoint_kv260.xmodel", h=INT8_SIZE[0], w=INT8_SIZE[1], swap=True, softmax_fix_point=7,
+        pc_path / "superpoint_kv260.xmodel",
+        h=INT8_SIZE[0],
+        w=INT8_SIZE[1],
+        swap=True,
+        softmax_fix_point=7,
         input_fix_point=emu.input.fix_point,
-        fix_points={65: emu.outputs["semi"].fix_point, 256: emu.outputs["desc"].fix_point})
+        fix_points={65: emu.outputs["semi"].fix_point, 256: emu.outputs["desc"].fix_point},
+    )
     for name in ("dpu.bit", "dpu.xclbin"):
         (pc_path / name).write_bytes(b"")
     monkeypatch.setenv("PYTHONPATH", str(FAKES) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -75,8 +82,7 @@ def test_notebook_takes_the_dpu_on_a_fake_board(path, pc_path, monkeypatch, int8
     nb = execute(path, pc_path)
     out = first_output(nb)
     assert "DPU on the kv260" in out and "fingerprint checked" in out
-    if "softmax_in_model=True" in "".join(c.source for c in nb.cells):
-        assert "CPU subgraph 'subgraph_cpu'" in out
+    assert "CPU subgraph 'subgraph_cpu'" in out
     assert images_in(nb) >= 1
 
 

@@ -1,5 +1,6 @@
 """Visual odometry: sequence loaders, association, back-projection and PnP on a synthetic scene, the
 failure path, evo trajectory metrics with known answers, plots, and `eval vo` end to end."""
+
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -7,12 +8,24 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+from conftest import requires
 
+from superpoint_dpu.core.errors import ConfigError
 from superpoint_dpu.evaluation import odometry as vo
-from superpoint_dpu.evaluation.sequences import (CAMERAS, Camera, Frame, Sequence, SequenceError, Trajectory,
-                                                 associate, load_sequence, matrix_to_quaternion,
-                                                 quaternion_to_matrix, read_tum_trajectory, write_tum_trajectory)
-from superpoint_dpu.runtime.errors import ConfigError
+from superpoint_dpu.evaluation.sequences import (
+    CAMERAS,
+    Camera,
+    Frame,
+    Sequence,
+    SequenceError,
+    Trajectory,
+    associate,
+    load_sequence,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    read_tum_trajectory,
+    write_tum_trajectory,
+)
 from superpoint_dpu.runtime.pipeline import Features
 
 DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
@@ -91,8 +104,11 @@ def test_quaternion_conversion_matches_rodrigues():
         q = matrix_to_quaternion(r[None])[0]
         assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
         np.testing.assert_allclose(quaternion_to_matrix(q[None])[0], r, atol=1e-12)
-    np.testing.assert_allclose(quaternion_to_matrix(np.array([[0, 0, np.sin(0.25), np.cos(0.25)]]))[0],
-                               rotation([0, 0, 1], np.degrees(0.5)), atol=1e-12)
+    np.testing.assert_allclose(
+        quaternion_to_matrix(np.array([[0, 0, np.sin(0.25), np.cos(0.25)]]))[0],
+        rotation([0, 0, 1], np.degrees(0.5)),
+        atol=1e-12,
+    )
 
 
 def _write(path: Path, text: str) -> Path:
@@ -167,8 +183,7 @@ def synthetic_scene(camera: Camera, motion: np.ndarray, n: int = 200, seed: int 
 MOTION = rigid(rotation([0.2, 1.0, 0.1], 8.0), [0.12, -0.03, 0.05])
 
 
-@pytest.mark.parametrize("camera", [CAMERAS["tum-fr2"], CAMERAS["icl-nuim"], CAMERAS["tum-fr3"]],
-                         ids=lambda c: c.name)
+@pytest.mark.parametrize("camera", [CAMERAS["tum-fr2"], CAMERAS["icl-nuim"], CAMERAS["tum-fr3"]], ids=lambda c: c.name)
 def test_backprojection_and_pnp_recover_a_known_motion(camera):
     points, px_i, px_j = synthetic_scene(camera, MOTION)
     np.testing.assert_allclose(vo.backproject(px_i, points[:, 2], camera), points, atol=1e-6)
@@ -181,8 +196,9 @@ def test_backprojection_and_pnp_recover_a_known_motion(camera):
 def test_essential_matrix_recovers_rotation_and_direction():
     camera = CAMERAS["tum-fr2"]
     _, px_i, px_j = synthetic_scene(camera, MOTION)
-    motion, inliers, mask = vo.essential_motion(vo.normalised(px_i, camera), vo.normalised(px_j, camera), camera,
-                                                vo.OdometryConfig())
+    motion, inliers, mask = vo.essential_motion(
+        vo.normalised(px_i, camera), vo.normalised(px_j, camera), camera, vo.OdometryConfig()
+    )
     assert inliers >= 190 and mask.sum() == inliers
     assert angle_deg(motion[:3, :3].T @ MOTION[:3, :3]) < 1e-3
     direction = MOTION[:3, 3] / np.linalg.norm(MOTION[:3, 3])
@@ -246,8 +262,13 @@ def synthetic_sequence(tmp_path, motions, points_in_frame=None, zero_depth=()):
         cam = (np.linalg.inv(pose) @ np.column_stack([world, np.ones(n)]).T).T[:, :3]
         px = cam[:, :2] / cam[:, 2:] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
         keep = np.arange(n) if points_in_frame is None or k not in points_in_frame else np.arange(points_in_frame[k])
-        features.append(SimpleNamespace(keypoints=px[keep].astype(np.float32), scores=np.ones(len(keep), np.float32),
-                                        descriptors=descriptors[keep]))
+        features.append(
+            SimpleNamespace(
+                keypoints=px[keep].astype(np.float32),
+                scores=np.ones(len(keep), np.float32),
+                descriptors=descriptors[keep],
+            )
+        )
         depth = np.zeros((480, 640), np.uint16)
         if k not in zero_depth:
             # Each point's true depth at its nearest pixel, where depth_at looks; only the 0.2 mm step of the
@@ -263,6 +284,7 @@ def synthetic_sequence(tmp_path, motions, points_in_frame=None, zero_depth=()):
     return Sequence("synthetic", tmp_path, "tum", camera, frames, gt), FakeSuperPoint(features)
 
 
+@requires("evo")
 def test_odometry_chain_recovers_poses_and_evaluate_writes_everything(tmp_path):
     motions = [rigid(rotation([0, 1, 0], 3.0), [0.05, 0.0, -0.04])] * 3
     seq, sp = synthetic_sequence(tmp_path, motions)
@@ -307,6 +329,7 @@ def test_first_step_without_depth_is_reported_as_identity_fallback(tmp_path):
     np.testing.assert_allclose(np.array(second.motion), good, atol=1e-3)
 
 
+@requires("evo")
 def test_monocular_chain_recovers_relative_step_lengths(tmp_path):
     short = rigid(rotation([0, 1, 0], 2.0), [0.06, 0.0, -0.08])  # 0.1 m
     long = rigid(rotation([1, 0, 0], -1.5), [0.0, 0.15, 0.2])  # 0.25 m
@@ -347,6 +370,7 @@ def _gt_like(n: int = 12) -> Trajectory:
     return Trajectory(100.0 + 0.1 * np.arange(n), np.stack(poses))
 
 
+@requires("evo")
 def test_metrics_identical_trajectories_are_zero():
     from superpoint_dpu.evaluation.trajectory_metrics import evaluate_trajectory
 
@@ -354,12 +378,19 @@ def test_metrics_identical_trajectories_are_zero():
     out = evaluate_trajectory(gt, Trajectory(gt.timestamps, gt.poses.copy()), frame_rate=10.0)
     for alignment in ("none", "se3", "sim3"):
         m = out[alignment]
-        for key in ("ape_translation_m", "ape_rotation_deg", "rpe_translation_m", "rpe_rotation_deg",
-                    "rpe_translation_m_per_s", "rpe_rotation_deg_per_s"):
+        for key in (
+            "ape_translation_m",
+            "ape_rotation_deg",
+            "rpe_translation_m",
+            "rpe_rotation_deg",
+            "rpe_translation_m_per_s",
+            "rpe_rotation_deg_per_s",
+        ):
             assert m[key] == pytest.approx(0.0, abs=1e-6), (alignment, key)
     assert out["none"]["rpe_per_second_delta_frames"] == 10 and out["none"]["rpe_pairs"] == 11
 
 
+@requires("evo")
 def test_metrics_known_offsets():
     from superpoint_dpu.evaluation.trajectory_metrics import trajectory_errors
 
@@ -382,9 +413,13 @@ def test_metrics_known_offsets():
     assert trajectory_errors(gt, Trajectory(gt.timestamps, scaled), "none").ape_translation_m > 0.05
 
 
+@requires("evo")
 def test_metrics_skip_alignment_of_two_poses_and_refuse_disjoint_times():
-    from superpoint_dpu.evaluation.trajectory_metrics import (TrajectoryMetricsError, evaluate_trajectory,
-                                                              trajectory_errors)
+    from superpoint_dpu.evaluation.trajectory_metrics import (
+        TrajectoryMetricsError,
+        evaluate_trajectory,
+        trajectory_errors,
+    )
 
     gt = _gt_like()
     pair = Trajectory(gt.timestamps[:2], gt.poses[:2])
@@ -413,6 +448,7 @@ def test_monocular_odometry_on_real_tum_frames(tmp_path, torch_backend):
     assert sim3["poses"] == 4 and sim3["rpe_rotation_deg"] < 3.0 and sim3["ape_translation_m"] < 0.1
 
 
+@requires("evo")
 def test_cli_eval_vo_rgbd_on_icl_frames(tmp_path, capsys):
     from superpoint_dpu.cli import main
 

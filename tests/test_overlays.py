@@ -4,19 +4,29 @@ pynq_dpu exists only on the board, so a stand-in module goes into sys.modules: i
 bitstream it is given, and its package folder is a temporary one holding dpu.bit and dpu.xclbin as
 ``pip install pynq-dpu`` leaves them.
 """
-import subprocess
+
 import sys
 import types
 from pathlib import Path
 
 import pytest
 
-from superpoint_dpu.compile.inspect_xmodel import B4096_FINGERPRINTS
 from superpoint_dpu.compile.inspect_xmodel import BOARDS as COMPILE_BOARDS
+from superpoint_dpu.core.errors import ConfigError, MissingDependencyError
 from superpoint_dpu.overlays import boards
-from superpoint_dpu.overlays.boards import (BITSTREAM_ENV, BOARD_ENV, BOARDS, PYNQ_BOARD_ENV, detect_board,
-                                            get_board, load_overlay, locate_overlay, manifest, pynq_dpu_xclbin)
-from superpoint_dpu.runtime.errors import ConfigError, MissingDependencyError
+from superpoint_dpu.overlays.boards import (
+    B4096_FINGERPRINTS,
+    BITSTREAM_ENV,
+    BOARD_ENV,
+    BOARDS,
+    PYNQ_BOARD_ENV,
+    detect_board,
+    get_board,
+    load_overlay,
+    locate_overlay,
+    manifest,
+    pynq_dpu_xclbin,
+)
 
 
 class FakeDpuOverlay:
@@ -72,8 +82,10 @@ def test_the_manifest_states_what_the_notes_state():
     ultra96 = BOARDS["ultra96"]
     assert ultra96.size == "B1600" and ultra96.cores is None and ultra96.target is None
     assert all(b.dpu == "DPUCZDX8G" and not b.softmax_ip for b in BOARDS.values())
-    assert all((b.overlay, b.overlay_vitis_ai, b.bitstream, b.xclbin) == ("DPU-PYNQ 2.5", "2.5", "dpu.bit",
-                                                                          "dpu.xclbin") for b in BOARDS.values())
+    assert all(
+        (b.overlay, b.overlay_vitis_ai, b.bitstream, b.xclbin) == ("DPU-PYNQ 2.5", "2.5", "dpu.bit", "dpu.xclbin")
+        for b in BOARDS.values()
+    )
 
 
 def test_the_compile_side_uses_this_one_board_table():
@@ -93,9 +105,14 @@ def test_the_b1600_fingerprint_is_unknown_rather_than_invented():
     with pytest.raises(ConfigError, match=r"Vitis AI '1\.4'"):
         BOARDS["kv260"].expected_fingerprint("1.4")
     rows = {row["board"]: row for row in manifest()}
-    assert rows["ultra96"]["fingerprints"] == {"any": "unknown here (not verified in the sources docs/TOOLCHAIN.md cites)"}
-    assert rows["kv260"]["fingerprints"] == {"2.5": "0x101000016010407", "3.0": "0x101000056010407",
-                                             "3.5": "0x101000056010407"}
+    assert rows["ultra96"]["fingerprints"] == {
+        "any": "unknown here (not verified in the sources docs/TOOLCHAIN.md cites)"
+    }
+    assert rows["kv260"]["fingerprints"] == {
+        "2.5": "0x101000016010407",
+        "3.0": "0x101000056010407",
+        "3.5": "0x101000056010407",
+    }
 
 
 def test_board_names():
@@ -104,10 +121,16 @@ def test_board_names():
         get_board("pynq-z2")
 
 
-@pytest.mark.parametrize("bitstream,xclbin", [("dpu.bit", "dpu.xclbin"), ("my_kit.bit", "my_k.xclbin"),
-                                              ("/o/superpoint.bit", "/o/superpoin.xclbin"),
-                                              ("/o/kv260_b4096.bit", "/o/kv260_b4096.xclbin"),
-                                              ("/o/habit.bit", "/o/ha.xclbin")])
+@pytest.mark.parametrize(
+    "bitstream,xclbin",
+    [
+        ("dpu.bit", "dpu.xclbin"),
+        ("my_kit.bit", "my_k.xclbin"),
+        ("/o/superpoint.bit", "/o/superpoin.xclbin"),
+        ("/o/kv260_b4096.bit", "/o/kv260_b4096.xclbin"),
+        ("/o/habit.bit", "/o/ha.xclbin"),
+    ],
+)
 def test_the_xclbin_name_follows_pynq_dpus_character_strip(bitstream, xclbin):
     assert pynq_dpu_xclbin(bitstream) == Path(xclbin)
 
@@ -116,10 +139,16 @@ def test_the_xclbin_name_follows_pynq_dpus_character_strip(bitstream, xclbin):
 # Board detection
 
 
-@pytest.mark.parametrize("model,board", [(b"Xilinx Kria KV260 Starter Kit\x00", "kv260"),
-                                         (b"ZynqMP KR260 revB\x00", "kr260"), (b"ZynqMP ZCU104 RevC\x00", "zcu104"),
-                                         (b"ZynqMP ZCU102 Rev1.0\x00", "zcu102"),
-                                         (b"Avnet Ultra96-V2 Rev1\x00", "ultra96")])
+@pytest.mark.parametrize(
+    "model,board",
+    [
+        (b"Xilinx Kria KV260 Starter Kit\x00", "kv260"),
+        (b"ZynqMP KR260 revB\x00", "kr260"),
+        (b"ZynqMP ZCU104 RevC\x00", "zcu104"),
+        (b"ZynqMP ZCU102 Rev1.0\x00", "zcu102"),
+        (b"Avnet Ultra96-V2 Rev1\x00", "ultra96"),
+    ],
+)
 def test_the_board_is_detected_from_the_device_tree(clean_env, tmp_path, model, board):
     set_model(clean_env, tmp_path, model)
     assert detect_board() is BOARDS[board]
@@ -164,8 +193,11 @@ def test_a_named_board_needs_no_detection(pynq_dpu):
     load_overlay("kr260")
     assert FakeDpuOverlay.created == [str(pynq_dpu / "dpu.bit")]
     files = locate_overlay("kr260", pynq_dpu_dir=pynq_dpu)
-    assert (files.board.name, files.xclbin, files.source) == ("kr260", pynq_dpu / "dpu.xclbin",
-                                                               "pynq_dpu's package folder")
+    assert (files.board.name, files.xclbin, files.source) == (
+        "kr260",
+        pynq_dpu / "dpu.xclbin",
+        "pynq_dpu's package folder",
+    )
 
 
 def test_a_custom_bitstream_from_the_argument_or_the_environment(pynq_dpu, tmp_path, clean_env):
@@ -229,5 +261,9 @@ def test_without_pynq_dpu_the_error_names_the_board_extra(clean_env):
 def test_the_board_modules_import_only_the_standard_library():
     from conftest import heavy_imports
 
-    assert heavy_imports(["superpoint_dpu.overlays.boards"],
-                         ("numpy", "cv2", "google.protobuf", "torch", "pynq", "pynq_dpu")) == []
+    assert (
+        heavy_imports(
+            ["superpoint_dpu.overlays.boards"], ("numpy", "cv2", "google.protobuf", "torch", "pynq", "pynq_dpu")
+        )
+        == []
+    )

@@ -1,14 +1,21 @@
 """The paired cluster bootstrap and the verdicts, on cases with a known answer."""
+
 import numpy as np
 import pytest
 
+from superpoint_dpu.core.errors import ConfigError
 from superpoint_dpu.evaluation.paired import compare, parse_bar, verdict
-from superpoint_dpu.runtime.errors import ConfigError
 
 
 def _rows(values_a, values_b, per_sequence=1, key="precision@3px"):
-    return [{"pair": f"s{i // per_sequence}/1-{i % per_sequence + 2}", "fp32": {key: a, "matches": 10},
-             "int8": {key: b, "matches": 10}} for i, (a, b) in enumerate(zip(values_a, values_b))]
+    return [
+        {
+            "pair": f"s{i // per_sequence}/1-{i % per_sequence + 2}",
+            "fp32": {key: a, "matches": 10},
+            "int8": {key: b, "matches": 10},
+        }
+        for i, (a, b) in enumerate(zip(values_a, values_b))
+    ]
 
 
 def test_a_constant_shift_has_a_zero_width_interval():
@@ -45,8 +52,10 @@ def test_pairs_of_one_sequence_are_resampled_together():
 
 
 def test_pooled_precision_weights_pairs_by_their_matches():
-    rows = [{"pair": "a/1-2", "x": {"precision@3px": 1.0, "matches": 90}, "y": {"precision@3px": 1.0, "matches": 10}},
-            {"pair": "b/1-2", "x": {"precision@3px": 0.0, "matches": 10}, "y": {"precision@3px": 0.0, "matches": 90}}]
+    rows = [
+        {"pair": "a/1-2", "x": {"precision@3px": 1.0, "matches": 90}, "y": {"precision@3px": 1.0, "matches": 10}},
+        {"pair": "b/1-2", "x": {"precision@3px": 0.0, "matches": 10}, "y": {"precision@3px": 0.0, "matches": 90}},
+    ]
     pooled, mean = compare(rows, "x", "y", ["pooled-prec@3", "prec@3"])
     assert (pooled.value_a, pooled.value_b) == (pytest.approx(0.9), pytest.approx(0.1))
     assert mean.value_a == mean.value_b == 0.5 and mean.difference == 0
@@ -71,22 +80,73 @@ def test_the_evaluation_end_to_end_on_three_images(tmp_path, int8_model, weights
     import json
 
     from conftest import BOAT, DATA, INT8_SIZE
+
     from superpoint_dpu.cli import main
 
     images = [BOAT / "1.png", sorted((DATA / "tum_fr2_desk").glob("*.png"))[0], DATA / "icl_nuim_tum" / "rgb"]
     h, w = INT8_SIZE
     size = f"{h}x{w}"
     pairs = tmp_path / "pairs"
-    assert main(["pairs", "make", *map(str, images[:2]), str(sorted(images[2].glob("*.png"))[0]), "--out",
-                 str(pairs), "--per-image", "2", "--size", size, "--kind", "both"]) == 0
+    assert (
+        main(
+            [
+                "pairs",
+                "make",
+                *map(str, images[:2]),
+                str(sorted(images[2].glob("*.png"))[0]),
+                "--out",
+                str(pairs),
+                "--per-image",
+                "2",
+                "--size",
+                size,
+                "--kind",
+                "both",
+            ]
+        )
+        == 0
+    )
     assert "wrote 12 pairs in 6 sequences" in capsys.readouterr().out
-    for name, extra in (("fp32", ["--backend", "torch", "--weights", str(weights_path)]),
-                        ("int8", ["--backend", "int8", "--model", str(int8_model.model)])):
-        assert main(["eval", "hpatches", str(pairs), *extra, "--size", size, "--means-only", "--json",
-                     str(tmp_path / f"{name}.json")]) == 0
+    for name, extra in (
+        ("fp32", ["--backend", "torch", "--weights", str(weights_path)]),
+        ("int8", ["--backend", "int8", "--model", str(int8_model.model)]),
+    ):
+        assert (
+            main(
+                [
+                    "eval",
+                    "hpatches",
+                    str(pairs),
+                    *extra,
+                    "--size",
+                    size,
+                    "--means-only",
+                    "--json",
+                    str(tmp_path / f"{name}.json"),
+                ]
+            )
+            == 0
+        )
     capsys.readouterr()
-    assert main(["eval", "compare", str(tmp_path / "fp32.json"), str(tmp_path / "int8.json"), "--a", "torch ps",
-                 "--b", "int8 ps", "--bar", "prec@3=0.02,H@3=0.03", "--json", str(tmp_path / "cmp.json")]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "compare",
+                str(tmp_path / "fp32.json"),
+                str(tmp_path / "int8.json"),
+                "--a",
+                "torch ps",
+                "--b",
+                "int8 ps",
+                "--bar",
+                "prec@3=0.02,H@3=0.03",
+                "--json",
+                str(tmp_path / "cmp.json"),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "int8 ps vs torch ps: prec@3" in out and "(95 %, 6 sequences, 12 pairs)" in out
     verdicts = {d["metric"]: d["verdict"] for d in json.loads((tmp_path / "cmp.json").read_text())}

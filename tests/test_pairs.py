@@ -1,34 +1,35 @@
 """pairs make: H_1_k maps view 1 onto view k (a known point lands where H says, with and without photometric
 changes), the same seed writes the same bytes, and eval hpatches reads the result unchanged."""
+
 import json
 
 import cv2
 import numpy as np
 import pytest
 
-from superpoint_dpu.evaluation.hpatches import list_pairs
+from superpoint_dpu.core.errors import ConfigError
 from superpoint_dpu.evaluation.homography import read_homography
+from superpoint_dpu.evaluation.hpatches import list_pairs
 from superpoint_dpu.evaluation.pairs import make_pairs, overlap
-from superpoint_dpu.runtime.errors import ConfigError
 
 SIZE = (96, 128)
 
 
 def _blobs(path, points, shape=(300, 400)):
     """A dark photograph with bright Gaussian blobs at ``points`` (x, y), saved to ``path``."""
-    ys, xs = np.mgrid[0:shape[0], 0:shape[1]]
+    ys, xs = np.mgrid[0 : shape[0], 0 : shape[1]]
     image = np.zeros(shape, np.float64)
     for x, y in points:
-        image += 200.0 * np.exp(-((xs - x) ** 2 + (ys - y) ** 2) / (2 * 3.0 ** 2))
+        image += 200.0 * np.exp(-((xs - x) ** 2 + (ys - y) ** 2) / (2 * 3.0**2))
     cv2.imwrite(str(path), np.clip(image + 20, 0, 255).astype(np.uint8))
 
 
 def _centroid(image, near, radius=6):
     """The intensity-weighted centre (x, y) of the blob around ``near``."""
     x0, y0 = int(round(near[0])), int(round(near[1]))
-    patch = image[max(0, y0 - radius):y0 + radius + 1, max(0, x0 - radius):x0 + radius + 1].astype(np.float64)
+    patch = image[max(0, y0 - radius) : y0 + radius + 1, max(0, x0 - radius) : x0 + radius + 1].astype(np.float64)
     weights = np.clip(patch - np.median(image), 0, None)
-    ys, xs = np.mgrid[max(0, y0 - radius):y0 + radius + 1, max(0, x0 - radius):x0 + radius + 1]
+    ys, xs = np.mgrid[max(0, y0 - radius) : y0 + radius + 1, max(0, x0 - radius) : x0 + radius + 1]
     return np.array([(weights * xs).sum() / weights.sum(), (weights * ys).sum() / weights.sum()])
 
 
@@ -40,8 +41,9 @@ def _warp(h, p):
 @pytest.mark.parametrize("kind", ["viewpoint", "illumination"])
 def test_h_maps_view_1_onto_view_k(tmp_path, kind):
     _blobs(tmp_path / "photo.png", [(200, 150)])
-    made = make_pairs([tmp_path / "photo.png"], tmp_path / "out", per_image=8, seed=3, size=SIZE, kinds=(kind,),
-                      progress=False)
+    made = make_pairs(
+        [tmp_path / "photo.png"], tmp_path / "out", per_image=8, seed=3, size=SIZE, kinds=(kind,), progress=False
+    )
     folder = tmp_path / "out" / ("v_photo" if kind == "viewpoint" else "i_photo")
     view1 = cv2.imread(str(folder / "1.png"), cv2.IMREAD_GRAYSCALE)
     p1 = _centroid(view1, np.unravel_index(np.argmax(view1), view1.shape)[::-1])
@@ -62,9 +64,18 @@ def test_h_maps_view_1_onto_view_k(tmp_path, kind):
 
 def test_the_same_seed_gives_the_same_bytes_and_another_seed_other_views(tmp_path):
     _blobs(tmp_path / "a.png", [(120, 80), (300, 200), (200, 150)])
-    runs = [make_pairs([tmp_path / "a.png"], tmp_path / name, per_image=3, seed=seed, size=SIZE,
-                       kinds=("viewpoint", "illumination"), progress=False)
-            for name, seed in (("one", 7), ("two", 7), ("three", 8))]
+    runs = [
+        make_pairs(
+            [tmp_path / "a.png"],
+            tmp_path / name,
+            per_image=3,
+            seed=seed,
+            size=SIZE,
+            kinds=("viewpoint", "illumination"),
+            progress=False,
+        )
+        for name, seed in (("one", 7), ("two", 7), ("three", 8))
+    ]
     files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
     assert len(files) == 2 * (1 + 3 + 3) + 1
     for f in files:

@@ -1,11 +1,12 @@
 """Preprocessing, the pipeline object, and bad inputs."""
+
 import cv2
 import numpy as np
 import pytest
-
 from conftest import BOAT, TUM
-from superpoint_dpu.runtime.errors import ImageError
-from superpoint_dpu.runtime.io import read_image
+
+from superpoint_dpu.core.errors import ImageError
+from superpoint_dpu.core.io import read_image
 from superpoint_dpu.runtime.pipeline import SuperPoint
 from superpoint_dpu.runtime.preprocess import preprocess, quantize_input, to_grey_float
 
@@ -62,16 +63,19 @@ def test_constant_and_black_images_give_no_keypoints(sp):
         assert len(feats) == 0 and feats.keypoints.shape == (0, 2) and feats.descriptors.shape == (0, 256)
 
 
-@pytest.mark.parametrize("image, match", [
-    (np.zeros((12, 40), np.uint8), "at least 16x16"),
-    (np.zeros((40, 15), np.uint8), "at least 16x16"),
-    (np.zeros((0, 0), np.uint8), "empty"),
-    (np.zeros((32, 32, 2), np.uint8), "grey"),
-    (np.zeros((32, 32), np.int32), "dtype"),
-    (np.full((32, 32), 3.0, np.float32), r"\[0, 1\]"),
-    (np.full((32, 32), np.nan, np.float32), "finite"),
-    ("not an array", "does not exist"),
-])
+@pytest.mark.parametrize(
+    "image, match",
+    [
+        (np.zeros((12, 40), np.uint8), "at least 16x16"),
+        (np.zeros((40, 15), np.uint8), "at least 16x16"),
+        (np.zeros((0, 0), np.uint8), "empty"),
+        (np.zeros((32, 32, 2), np.uint8), "grey"),
+        (np.zeros((32, 32), np.int32), "dtype"),
+        (np.full((32, 32), 3.0, np.float32), r"\[0, 1\]"),
+        (np.full((32, 32), np.nan, np.float32), "finite"),
+        ("not an array", "does not exist"),
+    ],
+)
 def test_bad_images_raise_image_error(sp, image, match):
     with pytest.raises(ImageError, match=match):
         sp.detect(image)

@@ -1,26 +1,33 @@
-"""QAT (quantize/qat.py), its export (quantize/qat_export.py) and the labels (quantize/labels.py).
+"""QAT (quantize/qat/), its export (quantize/qat_export.py) and the labels (quantize/labels.py).
 
 Real images from data/ at tiny sizes, the real default weights; QAT itself runs a few steps only.
 """
+
 import json
 from dataclasses import asdict
 
 import numpy as np
 import pytest
-
 from conftest import BOAT, TUM
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("brevitas")
 pytest.importorskip("onnxruntime")
 
+from superpoint_dpu.core.errors import ConfigError, WeightsError  # noqa: E402
+from superpoint_dpu.core.fixed_point import float2fix  # noqa: E402
 from superpoint_dpu.quantize import qat, qat_export  # noqa: E402
 from superpoint_dpu.quantize.calibration import CalibrationError  # noqa: E402
-from superpoint_dpu.quantize.labels import (AdaptationConfig, Label, adapt, dense_heatmap, detect_points,  # noqa: E402
-                                            load_labels, make_labels)
+from superpoint_dpu.quantize.labels import (  # noqa: E402
+    AdaptationConfig,
+    Label,
+    adapt,
+    dense_heatmap,
+    detect_points,
+    load_labels,
+    make_labels,
+)
 from superpoint_dpu.quantize.training_data import load_training_images  # noqa: E402
-from superpoint_dpu.runtime.errors import ConfigError, WeightsError  # noqa: E402
-from superpoint_dpu.runtime.fixed_point import float2fix  # noqa: E402
 
 SIZE = (48, 64)
 
@@ -50,8 +57,7 @@ def plain_labels(float_model, images):
 def trained(tmp_path_factory, images, plain_labels, weights_path):
     """A 2-step INT8 QAT run (its checkpoint), then resumed to 3 steps."""
     out = tmp_path_factory.mktemp("qat")
-    config = qat.QatConfig(steps=2, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2,
-                           lr_schedule="cosine")
+    config = qat.QatConfig(steps=2, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2, lr_schedule="cosine")
     qat.train(images.images, plain_labels, out, config, weights=weights_path, progress=False)
     config.steps = 3
     result = qat.train(images.images, plain_labels, out, config, weights=weights_path, progress=False)
@@ -59,7 +65,7 @@ def trained(tmp_path_factory, images, plain_labels, weights_path):
 
 
 def _codes(values, fix_point):
-    return np.rint(values * 2.0 ** fix_point).astype(np.int64)
+    return np.rint(values * 2.0**fix_point).astype(np.int64)
 
 
 def test_fake_quantisers_give_the_dpu_integers_on_real_tensors(float_model, images):
@@ -69,26 +75,27 @@ def test_fake_quantisers_give_the_dpu_integers_on_real_tensors(float_model, imag
     with torch.no_grad():
         real = torch.relu(float_model.convs["conv1a"](x))
     fp = model.fix_points()["conv1a.act"]
-    ties = torch.floor(real * 2 ** fp) / 2 ** fp + 0.5 / 2 ** fp  # every value exactly half-way between codes
+    ties = torch.floor(real * 2**fp) / 2**fp + 0.5 / 2**fp  # every value exactly half-way between codes
     act = model.acts["conv1a"]
     for values in (real, ties):
         with torch.no_grad():
             got = _codes(act(values).numpy(), fp)
         assert np.array_equal(got, float2fix(values.numpy(), fp, 8, "DPU_ROUND").astype(np.int64))
-    assert np.any(ties.numpy() * 2 ** fp % 1 == 0.5)
+    assert np.any(ties.numpy() * 2**fp % 1 == 0.5)
 
     conv = model.convs["conv3a"]
     fps = model.fix_points()
     w_fp, b_fp = fps["conv3a.weight"], fps["conv3a.bias"]
     for fp_, tensor, quant in ((w_fp, conv.weight, conv.weight_quant), (b_fp, conv.bias, conv.bias_quant)):
         w = tensor.detach()
-        tied = torch.floor(w * 2 ** fp_) / 2 ** fp_ - 0.5 / 2 ** fp_  # negative and positive ties
+        tied = torch.floor(w * 2**fp_) / 2**fp_ - 0.5 / 2**fp_  # negative and positive ties
         for values in (w, tied):
             with torch.no_grad():
                 out = quant(values)
             out = out.value if hasattr(out, "value") else out
-            assert np.array_equal(_codes(out.numpy(), fp_),
-                                  float2fix(values.numpy(), fp_, 8, "STD_ROUND").astype(np.int64))
+            assert np.array_equal(
+                _codes(out.numpy(), fp_), float2fix(values.numpy(), fp_, 8, "STD_ROUND").astype(np.int64)
+            )
     tied = np.array([-2.5, -0.5, 0.5, 2.5], np.float32)
     assert float2fix(tied, 0, 8, "STD_ROUND").tolist() == [-3, -1, 1, 3]
     assert float2fix(tied, 0, 8, "DPU_ROUND").tolist() == [-2, 0, 1, 3]
@@ -100,9 +107,9 @@ def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weight
     import onnx
     from onnx import numpy_helper
 
+    from superpoint_dpu.core.io import read_image
     from superpoint_dpu.quantize.ptq import check_dpu_quantization
     from superpoint_dpu.runtime.emulation import EmulationBackend
-    from superpoint_dpu.runtime.io import read_image
     from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess, quantize_input
 
     checkpoint, _ = trained
@@ -113,7 +120,10 @@ def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weight
     fps = model.fix_points()
     proto = onnx.load(report.int8_model)
     listed = {t.name: t.fix_point for t in check_dpu_quantization(proto)}
-    assert listed["convs.conv2b.weight"] == fps["conv2b.weight"] and listed["adds.convDa.bias"] == fps["convDa.affine.bias"]
+    assert (
+        listed["convs.conv2b.weight"] == fps["conv2b.weight"]
+        and listed["adds.convDa.bias"] == fps["convDa.affine.bias"]
+    )
     inits = {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer}
     bias = model.convs["convPb"].bias.detach().numpy()
     assert np.array_equal(inits["convs.convPb.bias_quantized"], float2fix(bias, fps["convPb.bias"], 8, "STD_ROUND"))
@@ -146,9 +156,10 @@ def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weight
 def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, plain_labels):
     model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
     config = qat.QatConfig(size=SIZE, fix_point_lr=0.0)  # the training defaults (lr 1e-4, distillation 1)
-    batch = qat.make_batch(images.images, plain_labels, [0, 1], np.random.default_rng(0),
-                           AdaptationConfig(**config.warp))
-    optimizer = qat._optimizer(model, config)
+    batch = qat.make_batch(
+        images.images, plain_labels, [0, 1], np.random.default_rng(0), AdaptationConfig(**config.warp)
+    )
+    optimizer = qat.training._optimizer(model, config)
     losses = []
     for _ in range(6):
         terms = qat.qat_losses(model, float_model, batch, config, torch.device("cpu"))
@@ -177,7 +188,9 @@ def test_cosine_schedule_anneals_both_learning_rates(trained):
     with pytest.raises(ConfigError, match="lr_schedule"):
         qat.QatConfig(lr_schedule="step")
     older = {k: v for k, v in asdict(qat.QatConfig()).items() if k != "lr_schedule"}  # before the setting
-    assert qat._same_run(older, asdict(qat.QatConfig())) and not qat._same_run(older, asdict(config))
+    assert qat.checkpoints._same_run(older, asdict(qat.QatConfig())) and not qat.checkpoints._same_run(
+        older, asdict(config)
+    )
 
 
 def test_shift_limits_are_enforced(float_model, images):
@@ -206,8 +219,9 @@ def test_low_bit_variant_exports_qdq_and_qonnx(float_model, images, tmp_path, we
     report = qat_export.export_qat(checkpoint, tmp_path, *SIZE, weights=weights_path)
     graph = onnx.load(report.qonnx_model).graph
     values = {i.name: onnx.numpy_helper.to_array(i) for i in graph.initializer}
-    values.update({n.output[0]: onnx.numpy_helper.to_array(n.attribute[0].t) for n in graph.node
-                   if n.op_type == "Constant"})
+    values.update(
+        {n.output[0]: onnx.numpy_helper.to_array(n.attribute[0].t) for n in graph.node if n.op_type == "Constant"}
+    )
     bits = [int(values[n.input[3]]) for n in graph.node if n.op_type == "Quant"]
     assert len(bits) >= 60 and set(bits) == {2, 4, 8}
     emulation = EmulationBackend(report.int8_model)
@@ -223,8 +237,8 @@ def test_low_bit_variant_exports_qdq_and_qonnx(float_model, images, tmp_path, we
 def test_labels_are_consistent_under_a_known_warp(float_model, tmp_path):
     import cv2
 
+    from superpoint_dpu.core.io import read_image
     from superpoint_dpu.evaluation.homography import warp_points
-    from superpoint_dpu.runtime.io import read_image
     from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess
 
     height, width = 120, 160
@@ -286,12 +300,28 @@ def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
     from superpoint_dpu.cli import main
     from superpoint_dpu.runtime.emulation import EmulationBackend
 
-    common = ["--images", str(TUM[0].parent), "--size", "48x64", "--homographies", "2",
-              "--weights", str(weights_path)]
+    common = ["--images", str(TUM[0].parent), "--size", "48x64", "--homographies", "2", "--weights", str(weights_path)]
     assert main(["labels", *common, "--out", str(tmp_path / "labels")]) == 0
     assert len(list((tmp_path / "labels").glob("*.npz"))) == len(TUM)
-    assert main(["qat", *common, "--labels", str(tmp_path / "labels"), "--out", str(tmp_path / "run"),
-                 "--steps", "1", "--batch", "1", "--export-size", "48x64"]) == 0
+    assert (
+        main(
+            [
+                "qat",
+                *common,
+                "--labels",
+                str(tmp_path / "labels"),
+                "--out",
+                str(tmp_path / "run"),
+                "--steps",
+                "1",
+                "--batch",
+                "1",
+                "--export-size",
+                "48x64",
+            ]
+        )
+        == 0
+    )
     model = tmp_path / "run" / "export" / "superpoint_qat_int8_48x64.onnx"
     assert EmulationBackend(model).outputs["desc"].shape == (1, 6, 8, 256)
     assert (tmp_path / "run" / "export" / "superpoint_qat_int8_48x64_fp32.onnx").is_file()

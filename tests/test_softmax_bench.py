@@ -1,4 +1,5 @@
 """Re-targeting a QDQ model to another size, and the softmax-placement benchmark on a tiny size."""
+
 import json
 import math
 import os
@@ -6,22 +7,28 @@ from dataclasses import fields
 
 import cv2
 import numpy as np
-import onnx
 import pytest
+
+pytest.importorskip("onnx", reason="needs the host or dev extras")
+import onnx
+from conftest import BOAT, DATA, TUM
 from onnx import helper
 
-from conftest import BOAT, DATA, TUM
 from superpoint_dpu.cli import main
+from superpoint_dpu.core.errors import ConfigError, ImageError, ModelError
+from superpoint_dpu.core.io import read_image
 from superpoint_dpu.evaluation.bench_plots import plot_softmax_bench
-from superpoint_dpu.evaluation.paced_backend import PacedBackend, paced_stage_s
-from superpoint_dpu.evaluation.softmax_bench import (PAPER_TABLE_II, PlacementResult, format_tables, pick_folder,
-                                                     run_softmax_bench, verified_matches)
+from superpoint_dpu.evaluation.softmax_bench import (
+    PlacementResult,
+    format_tables,
+    pick_folder,
+    run_softmax_bench,
+    verified_matches,
+)
 from superpoint_dpu.quantize.outliers import fix_points, set_fix_points
 from superpoint_dpu.quantize.ptq import quantize_superpoint
 from superpoint_dpu.quantize.resize import resize_model
 from superpoint_dpu.runtime.emulation import EmulationBackend
-from superpoint_dpu.runtime.errors import ConfigError, ImageError, ModelError
-from superpoint_dpu.runtime.io import read_image
 from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess, quantize_input
 
 SOURCE = (64, 80)
@@ -34,8 +41,9 @@ def models(tmp_path_factory, weights_path):
     paths = {}
     for size in (SOURCE, TARGET):
         paths[size] = folder / f"sp_{size[0]}x{size[1]}_int8.onnx"
-        quantize_superpoint([DATA / "tum_fr2_desk"], *size, paths[size], weights=weights_path,
-                            num_images=2, progress=False)
+        quantize_superpoint(
+            [DATA / "tum_fr2_desk"], *size, paths[size], weights=weights_path, num_images=2, progress=False
+        )
     return paths
 
 
@@ -65,8 +73,11 @@ def test_resize_is_cached_and_rebuilt_when_the_source_changes(models, tmp_path):
     assert resize_model(source, *SOURCE) == source  # already that size
     source.write_bytes(models[TARGET].read_bytes())  # another model under the same name
     rebuilt = resize_model(source, 32, 40)
-    assert rebuilt == first and EmulationBackend(rebuilt).outputs["semi"].fix_point == \
-        EmulationBackend(models[TARGET]).outputs["semi"].fix_point
+    assert (
+        rebuilt == first
+        and EmulationBackend(rebuilt).outputs["semi"].fix_point
+        == EmulationBackend(models[TARGET]).outputs["semi"].fix_point
+    )
     meta = {p.key: p.value for p in onnx.load(str(rebuilt)).metadata_props}
     assert (meta["height"], meta["width"]) == ("32", "40")
 
@@ -77,8 +88,12 @@ def test_resize_refuses_bad_sizes_and_size_dependent_models(models, tmp_path):
     x = helper.make_tensor_value_info("image", onnx.TensorProto.FLOAT, [1, 1, 16, 16])
     y = helper.make_tensor_value_info("flat", onnx.TensorProto.FLOAT, [1, 256])
     z = helper.make_tensor_value_info("same", onnx.TensorProto.FLOAT, [1, 1, 16, 16])
-    graph = helper.make_graph([helper.make_node("Flatten", ["image"], ["flat"]),
-                               helper.make_node("Identity", ["image"], ["same"])], "g", [x], [y, z])
+    graph = helper.make_graph(
+        [helper.make_node("Flatten", ["image"], ["flat"]), helper.make_node("Identity", ["image"], ["same"])],
+        "g",
+        [x],
+        [y, z],
+    )
     path = tmp_path / "flatten.onnx"
     onnx.save(helper.make_model(graph), str(path))
     with pytest.raises(ModelError, match="Flatten"):
@@ -107,13 +122,21 @@ def test_frames_go_to_the_folder_of_the_closest_aspect_ratio():
 
 
 def test_bench_on_a_tiny_size_fills_every_column(models, tmp_path):
-    bench = run_softmax_bench([TUM[0].parent], "int8", models[SOURCE], sizes=[(60, 80)], rounds=2,
-                              min_pass_s=0.0, min_frames=3, progress=False)
+    bench = run_softmax_bench(
+        [TUM[0].parent],
+        "int8",
+        models[SOURCE],
+        sizes=[(60, 80)],
+        rounds=2,
+        min_pass_s=0.0,
+        min_frames=3,
+        progress=False,
+    )
     assert bench.threads >= 1 and len(bench.sizes) == 1
     size = bench.sizes[0]
     assert (size.height, size.width, size.run_height, size.run_width) == (60, 80, 56, 80)
     assert size.dataset == "TUM" and size.num_frames == len(TUM) and size.frames_per_pass >= 3
-    assert list(size.placements) == ["ps", "ps-sparse", "dpu"]
+    assert list(size.placements) == ["ps", "ps-sparse", "ps-int8"]
     for result in size.placements.values():
         for f in fields(PlacementResult):
             value = getattr(result, f.name)
@@ -122,11 +145,13 @@ def test_bench_on_a_tiny_size_fills_every_column(models, tmp_path):
         assert result.backend_ms > 0 and result.serial_fps > 0 and result.stream_fps > 0
         assert result.bound_fps >= result.serial_fps * 0.5 and result.stream_identical
         assert 0 < result.verified_matches <= result.matches and result.frames_timed == 2 * size.frames_per_pass
-        assert len(result.stream_ratio_rounds) == len(result.stream_speedup_rounds) == len(result.serial_fps_rounds) == 2
+        assert (
+            len(result.stream_ratio_rounds) == len(result.stream_speedup_rounds) == len(result.serial_fps_rounds) == 2
+        )
         assert 0 < result.stream_gain_ceiling < 1 and result.paced_late == 0
-    ps, sparse, dpu = (size.placements[p] for p in ("ps", "ps-sparse", "dpu"))
+    ps, sparse, dpu = (size.placements[p] for p in ("ps", "ps-sparse", "ps-int8"))
     assert ps.matches == sparse.matches and sparse.cells_evaluated < 1.0 == ps.cells_evaluated
-    assert dpu.softmax_in_backend and not ps.softmax_in_backend
+    assert dpu.softmax_ms > 0 and dpu.keypoints > 0  # the model's softmax runs on the PS, from the same heads
     table = format_tables(bench)
     assert "Streaming over 3 cells" in table
     rows = [line for line in table.splitlines() if line.startswith("| 80×60 (run 80×56)")]
@@ -137,49 +162,35 @@ def test_bench_on_a_tiny_size_fills_every_column(models, tmp_path):
 
 
 def test_paced_bench_replays_the_emulation_at_the_given_stage_time(models):
-    bench = run_softmax_bench([TUM[0].parent], "int8", models[SOURCE], sizes=[(60, 80)], placements=["ps", "dpu"],
-                              rounds=2, min_pass_s=0.0, min_frames=3, progress=False, pace="8")
+    bench = run_softmax_bench(
+        [TUM[0].parent],
+        "int8",
+        models[SOURCE],
+        sizes=[(60, 80)],
+        placements=["ps", "dpu"],
+        rounds=2,
+        min_pass_s=0.0,
+        min_frames=3,
+        progress=False,
+        pace="8",
+    )
     size = bench.sizes[0]
     assert bench.pace == "8" and size.paced_ms == 8.0
-    plain = run_softmax_bench([TUM[0].parent], "int8", models[SOURCE], sizes=[(60, 80)], placements=["ps", "dpu"],
-                              rounds=2, min_pass_s=0.0, min_frames=3, progress=False)
+    plain = run_softmax_bench(
+        [TUM[0].parent],
+        "int8",
+        models[SOURCE],
+        sizes=[(60, 80)],
+        placements=["ps", "dpu"],
+        rounds=2,
+        min_pass_s=0.0,
+        min_frames=3,
+        progress=False,
+    )
     for p, result in size.placements.items():
         assert result.paced_late == 0 and result.backend_ms >= 8.0  # every timed call replayed, held 8 ms
         assert result.stream_identical and result.matches == plain.sizes[0].placements[p].matches
     assert "paced 8.00 ms" in format_tables(bench) and "replayed at a paced stage time (8 ms)" in format_tables(bench)
-
-
-def test_paced_backend_counts_misses_and_late_calls_and_keeps_outputs_read_only():
-    calls = []
-
-    class Inner:
-        name = "inner"
-        input, outputs, fixed_size = "in", {"semi": "s"}, (8, 8)
-
-        def run(self, x):
-            calls.append(x.sum())
-            return {"semi": x * 2}
-
-    paced = PacedBackend(Inner(), 0.001)
-    x = np.ones((1, 8, 8, 1), np.int8)
-    first, second = paced.run(x), paced.run(x.copy())
-    assert len(calls) == 1 and paced.misses == 1 and np.array_equal(first["semi"], second["semi"])
-    with pytest.raises(ValueError):
-        second["semi"][0, 0, 0, 0] = 5
-    assert paced.name == "inner paced 1 ms" and paced.fixed_size == (8, 8)
-    slow = PacedBackend(Inner(), 1e-9)
-    slow.run(x)
-    slow.run(x)
-    assert slow.late >= 1
-    assert paced_stage_s("paper", 128, 416, PAPER_TABLE_II) == pytest.approx(1 / 58.6)
-    assert paced_stage_s("17", 1, 1, PAPER_TABLE_II) == pytest.approx(0.017)
-    for bad, message in (("fast", "paper' or a stage time"), ("-3", "positive"), ("0", "positive")):
-        with pytest.raises(ConfigError, match=message):
-            paced_stage_s(bad, 128, 416, PAPER_TABLE_II)
-    with pytest.raises(ConfigError, match="paper's sizes only"):
-        paced_stage_s("paper", 100, 100, PAPER_TABLE_II)
-    with pytest.raises(ConfigError, match="positive number of seconds"):
-        PacedBackend(Inner(), 0)
 
 
 def test_bench_refuses_bad_requests(models):
@@ -191,14 +202,38 @@ def test_bench_refuses_bad_requests(models):
 
 def test_cli_bench_softmax(models, tmp_path, capsys):
     out = tmp_path / "bench.json"
-    rc = main(["bench", "softmax", "--frames", str(TUM[0].parent), "--model", str(models[SOURCE]), "--sizes",
-               "32x40", "--placements", "ps", "dpu", "--rounds", "1", "--threads", "1", "--json", str(out),
-               "--plot", str(tmp_path / "bench.png")])
+    rc = main(
+        [
+            "bench",
+            "softmax",
+            "--frames",
+            str(TUM[0].parent),
+            "--model",
+            str(models[SOURCE]),
+            "--sizes",
+            "32x40",
+            "--placements",
+            "ps",
+            "dpu",
+            "--rounds",
+            "1",
+            "--threads",
+            "1",
+            "--json",
+            str(out),
+            "--plot",
+            str(tmp_path / "bench.png"),
+        ]
+    )
     assert rc == 0
     report = json.loads(out.read_text())
-    assert report["threads"] == 1 and list(report["sizes"][0]["placements"]) == ["ps", "dpu"]
+    assert report["threads"] == 1 and list(report["sizes"][0]["placements"]) == ["ps", "ps-int8"]
     assert out.with_suffix(".md").read_text().startswith("Softmax placement")
     assert os.path.getsize(tmp_path / "bench.png") > 0
     assert "stream / bound" in capsys.readouterr().out
-    assert main(["bench", "softmax", "--frames", str(tmp_path / "none"), "--model", str(models[SOURCE]),
-                 "--sizes", "32x40"]) == 2
+    assert (
+        main(
+            ["bench", "softmax", "--frames", str(tmp_path / "none"), "--model", str(models[SOURCE]), "--sizes", "32x40"]
+        )
+        == 2
+    )

@@ -1,27 +1,36 @@
 """Bias correction of the PTQ model, and the stage table of where the INT8 model loses FP32's keypoints."""
+
 import math
 
 import numpy as np
-import onnx
 import pytest
 
+pytest.importorskip("onnx", reason="needs the host or dev extras")
+import onnx
 from conftest import BOAT, DATA, INT8_SIZE
+
+from superpoint_dpu.core.contract import PostprocessConfig
+from superpoint_dpu.core.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
+from superpoint_dpu.core.io import read_image
 from superpoint_dpu.evaluation.stages import classify_lost, format_stages, kept_fraction, stage_report
-from superpoint_dpu.quantize.bias_correction import _mean_outputs, correctable_convs, correct_biases
+from superpoint_dpu.quantize.bias_correction import _mean_outputs, correct_biases, correctable_convs
 from superpoint_dpu.quantize.calibration import load_calibration_set
 from superpoint_dpu.quantize.outliers import _fp32_name
 from superpoint_dpu.quantize.ptq import PtqConfig, check_dpu_quantization, quantize_superpoint
-from superpoint_dpu.runtime.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
-from superpoint_dpu.runtime.io import read_image
-from superpoint_dpu.runtime.postprocess import PostprocessConfig
 from superpoint_dpu.runtime.preprocess import fit_to_size, to_grey_float
 
 
 @pytest.fixture(scope="module")
 def corrected(tmp_path_factory, weights_path):
     out = tmp_path_factory.mktemp("int8_bc") / "sp_int8.onnx"
-    return quantize_superpoint([DATA / "tum_fr2_desk"], *INT8_SIZE, out, weights=weights_path, progress=False,
-                               config=PtqConfig(bias_correction=True))
+    return quantize_superpoint(
+        [DATA / "tum_fr2_desk"],
+        *INT8_SIZE,
+        out,
+        weights=weights_path,
+        progress=False,
+        config=PtqConfig(bias_correction=True),
+    )
 
 
 def _worst_shifts(fp32_path, model, images):
@@ -88,11 +97,23 @@ def test_kept_fraction_and_lost_point_classes():
 
 def test_stage_table_on_the_shipped_pair(int8_model):
     model = onnx.load(int8_model.model)
-    report = stage_report(int8_model.fp32_model, int8_model.model, check_dpu_quantization(model), _images(),
-                          per_tensor_images=1, progress=False)
+    report = stage_report(
+        int8_model.fp32_model,
+        int8_model.model,
+        check_dpu_quantization(model),
+        _images(),
+        per_tensor_images=1,
+        progress=False,
+    )
     rows = {r.stage: r for r in report.rows}
-    assert list(rows) == ["input", "semi output", "weights and biases", "activations", "weights + activations",
-                          "INT8 model"]
+    assert list(rows) == [
+        "input",
+        "semi output",
+        "weights and biases",
+        "activations",
+        "weights + activations",
+        "INT8 model",
+    ]
     for r in rows.values():
         assert 0.0 <= r.keypoints_kept_p10 <= r.keypoints_kept <= 1.0 and r.fp32_keypoints > 20
     # one grid alone costs less than all of them
@@ -122,8 +143,25 @@ def test_fidelity_cli_prints_and_writes_the_stage_table(int8_model, tmp_path, ca
     images.mkdir()
     shutil.copy(BOAT / "1.png", images / "1.png")
     out = tmp_path / "fid.json"
-    assert main(["fidelity", "--fp32", int8_model.fp32_model, "--int8", int8_model.model, "--images", str(images),
-                 "--sensitivity-images", "0", "--stages", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "fidelity",
+                "--fp32",
+                int8_model.fp32_model,
+                "--int8",
+                int8_model.model,
+                "--images",
+                str(images),
+                "--sensitivity-images",
+                "0",
+                "--stages",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "where the keypoints go (1 images" in text and "INT8 model" in text
     saved = json.loads(out.read_text())

@@ -1,18 +1,19 @@
 """Streaming: order, overlap, bounded run-ahead, errors from either stage reach the caller, clean shutdown."""
+
 import threading
 import time
 import tracemalloc
 
 import numpy as np
 import pytest
-
 from conftest import TUM
+
+from superpoint_dpu.core.errors import ConfigError
+from superpoint_dpu.core.io import read_image
+from superpoint_dpu.core.tensors import TensorInfo
 from superpoint_dpu.runtime import pipeline as pipeline_module
-from superpoint_dpu.runtime.errors import ConfigError
-from superpoint_dpu.runtime.io import read_image
 from superpoint_dpu.runtime.pipeline import SuperPoint
 from superpoint_dpu.runtime.streaming import pipelined
-from superpoint_dpu.runtime.tensors import TensorInfo
 
 H, W = 120, 160
 
@@ -30,11 +31,14 @@ class FakeInt8Backend:
 
     name = "fake-int8"
     fixed_size = (H, W)
+    softmax = None
 
     def __init__(self, fail_at=None):
         self.input = TensorInfo("image", (1, H, W, 1), "int8", 7)
-        self.outputs = {"semi": TensorInfo("semi", (1, H // 8, W // 8, 65), "int8", 3),
-                        "desc": TensorInfo("desc", (1, H // 8, W // 8, 256), "int8", 5)}
+        self.outputs = {
+            "semi": TensorInfo("semi", (1, H // 8, W // 8, 65), "int8", 3),
+            "desc": TensorInfo("desc", (1, H // 8, W // 8, 256), "int8", 5),
+        }
         self.calls = 0
         self.fail_at = fail_at
 
@@ -125,6 +129,7 @@ def _fail_at_5(message):
         if k == 5:
             raise Boom(message)
         return k
+
     return stage
 
 
@@ -151,6 +156,7 @@ def test_the_next_item_is_prepared_before_the_current_result_is_handed_over():
     def consume(k):
         events.append(("consume", k))
         return k
+
     assert list(pipelined(range(30), lambda k: k, consume, prepare=prepare)) == list(range(30))
     for k in range(29):  # the caller's post-processing never competes with the worker's preprocessing
         assert events.index(("prepare", k + 1)) < events.index(("consume", k))

@@ -1,4 +1,5 @@
 """The Vitis AI docker path (quantize/vitis.py) against a fake vai_q_pytorch that enforces the documented call order."""
+
 import json
 import math
 import os
@@ -8,11 +9,13 @@ import sysconfig
 from pathlib import Path
 
 import pytest
+
+pytest.importorskip("torch", reason="needs the host or dev extras")
 import torch
 
+from superpoint_dpu.core.errors import ModelError
 from superpoint_dpu.quantize import vitis
 from superpoint_dpu.quantize.calibration import list_images
-from superpoint_dpu.runtime.errors import ModelError
 
 ROOT = Path(__file__).resolve().parents[1]
 FAKES = ROOT / "tests" / "fakes"
@@ -60,7 +63,7 @@ def _forwards(nndct, label):
 
 
 def _probe():
-    from superpoint_dpu.runtime.io import read_image
+    from superpoint_dpu.core.io import read_image
     from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess
 
     return preprocess(fit_to_size(read_image(sorted(TUM_DIR.glob("*.png"))[0]), *SIZE)[0]).image
@@ -76,15 +79,23 @@ def test_the_quantiser_sees_the_deployable_form_with_each_module_used_once(nndct
     nndct.QatProcessor(model, (x,), bitwidth=8, device=CPU).trainable_model()
     from superpoint_dpu.models.superpoint import MagicLeapSuperPoint
 
-    with pytest.raises(ValueError, match="called multiple times"):  # MagicLeap's layout calls one ReLU and one max-pool module 10x
+    with pytest.raises(
+        ValueError, match="called multiple times"
+    ):  # MagicLeap's layout calls one ReLU and one max-pool module 10x
         nndct.QatProcessor(MagicLeapSuperPoint().eval(), (x,), bitwidth=8, device=CPU).trainable_model()
 
 
 def test_ptq_runs_on_the_2_5_api_calib_then_test_and_checks_the_written_xmodel(nndct, tmp_path, weights_path):
     """torch_quantizer@v2.5 has no ``target``: passing one is a TypeError in the 2.5 docker."""
     report = vitis.run("ptq", [TUM_DIR], *SIZE, tmp_path, weights=weights_path, progress=False)
-    assert _calls(nndct) == ["Inspector", "inspect", "torch_quantizer", "export_quant_config", "torch_quantizer",
-                             "export_xmodel"]
+    assert _calls(nndct) == [
+        "Inspector",
+        "inspect",
+        "torch_quantizer",
+        "export_quant_config",
+        "torch_quantizer",
+        "export_xmodel",
+    ]
     quantizers = [d for name, d in nndct.CALLS if name == "torch_quantizer"]
     assert [q["quant_mode"] for q in quantizers] == ["calib", "test"]
     for q in quantizers:
@@ -116,9 +127,23 @@ def test_the_3x_api_gets_the_target_and_an_unknown_api_is_refused(nndct, tmp_pat
     import pytorch_nndct.apis as apis
 
     class Quantizer30(apis.torch_quantizer):
-        def __init__(self, quant_mode, module, input_args=None, state_dict_file=None, output_dir="quantize_result",
-                     bitwidth=None, mix_bit=False, device=torch.device("cuda"), lstm=False, app_deploy="CV",
-                     qat_proc=False, custom_quant_ops=None, quant_config_file=None, target=None):
+        def __init__(
+            self,
+            quant_mode,
+            module,
+            input_args=None,
+            state_dict_file=None,
+            output_dir="quantize_result",
+            bitwidth=None,
+            mix_bit=False,
+            device=torch.device("cuda"),
+            lstm=False,
+            app_deploy="CV",
+            qat_proc=False,
+            custom_quant_ops=None,
+            quant_config_file=None,
+            target=None,
+        ):
             nndct.record("target", target=target)
             super().__init__(quant_mode, module, input_args, state_dict_file, output_dir, bitwidth, mix_bit, device)
 
@@ -146,8 +171,9 @@ def test_the_inspector_report_is_named_after_the_dpu(nndct, tmp_path, weights_pa
 
 def test_cuda_without_cuda_falls_back_to_the_cpu_as_vai_q_pytorch_does(nndct, tmp_path, weights_path, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    report = vitis.run("ptq", [TUM_DIR], *SIZE, tmp_path, weights=weights_path, device="cuda", inspect=False,
-                       progress=False)
+    report = vitis.run(
+        "ptq", [TUM_DIR], *SIZE, tmp_path, weights=weights_path, device="cuda", inspect=False, progress=False
+    )
     assert report.device == "cpu" and "CUDA is not available" in report.notes[0]
     assert {d["device"] for name, d in nndct.CALLS if name == "torch_quantizer"} == {"cpu"}
 
@@ -196,8 +222,7 @@ def test_an_exit_inside_vai_q_pytorch_becomes_our_error(nndct, tmp_path, weights
 
     monkeypatch.setattr(apis.torch_quantizer, "export_quant_config", exits)
     with pytest.raises(vitis.VitisQuantizeError, match="exit code 2"):
-        vitis.run("ptq", [TUM_DIR], *SIZE, tmp_path, weights=weights_path, step="calib", inspect=False,
-                  progress=False)
+        vitis.run("ptq", [TUM_DIR], *SIZE, tmp_path, weights=weights_path, step="calib", inspect=False, progress=False)
 
 
 def test_qat_runs_the_qat_processor_flow_with_a_bare_tensor(nndct, tmp_path, weights_path, monkeypatch):
@@ -205,8 +230,14 @@ def test_qat_runs_the_qat_processor_flow_with_a_bare_tensor(nndct, tmp_path, wei
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "out"
     report = vitis.run("qat", [TUM_DIR], *SIZE, out, weights=weights_path, epochs=2, inspect=False, progress=False)
-    assert _calls(nndct) == ["QatProcessor", "trainable_model", "to_deployable", "QatProcessor", "deployable_model",
-                             "export_xmodel"]
+    assert _calls(nndct) == [
+        "QatProcessor",
+        "trainable_model",
+        "to_deployable",
+        "QatProcessor",
+        "deployable_model",
+        "export_xmodel",
+    ]
     training = _forwards(nndct, "trainable_model")
     assert len(training) == 2 * N_IMAGES and all(f["training"] for f in training)
     assert dict(nndct.CALLS)["deployable_model"]["used_for_xmodel"] is True
@@ -243,8 +274,13 @@ def test_the_fake_behaves_as_the_2_5_source(nndct, tmp_path, capsys):
     """The fake's own rules, each from the file@v2.5 its docstring names."""
     import inspect as pyinspect
 
-    from pytorch_nndct.apis import (INSPECT_PARAMETERS, QAT_PROCESSOR_PARAMETERS, TORCH_QUANTIZER_PARAMETERS,
-                                    Inspector, torch_quantizer)
+    from pytorch_nndct.apis import (
+        INSPECT_PARAMETERS,
+        QAT_PROCESSOR_PARAMETERS,
+        TORCH_QUANTIZER_PARAMETERS,
+        Inspector,
+        torch_quantizer,
+    )
 
     assert tuple(pyinspect.signature(torch_quantizer).parameters) == TORCH_QUANTIZER_PARAMETERS
     assert tuple(pyinspect.signature(Inspector.inspect).parameters)[1:] == INSPECT_PARAMETERS
@@ -340,8 +376,14 @@ def _script(argv, tmp_path, env=None):
     install), only the checkout and the fake pytorch_nndct."""
     path = os.pathsep.join([str(FAKES), sysconfig.get_paths()["purelib"]])
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=path, **(env or {}))
-    proc = subprocess.run([sys.executable, "-S", "-c", _SCRIPT] + argv, cwd=str(tmp_path), env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-S", "-c", _SCRIPT] + argv,
+        cwd=str(tmp_path),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["code"] == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -363,8 +405,14 @@ def test_each_step_runs_from_a_checkout_and_loads_only_py37_code(tmp_path, weigh
     assert all(ROOT in f.parents for f in files), files
     assert ROOT / "quantize" / "calibration.py" in files and ROOT / "models" / "deployable.py" in files
     vermin = Path(sys.executable).parent / "vermin"
-    cmd = [str(vermin), "--target=3.7-", "--violations", "--no-tips", "--eval-annotations",
-           str(ROOT / "quantize" / "vitis.py")] + [str(f) for f in sorted(files)]
+    cmd = [
+        str(vermin),
+        "--target=3.7-",
+        "--violations",
+        "--no-tips",
+        "--eval-annotations",
+        str(ROOT / "quantize" / "vitis.py"),
+    ] + [str(f) for f in sorted(files)]
     check = subprocess.run(cmd, capture_output=True, text=True)
     assert check.returncode == 0, check.stdout + check.stderr
 
@@ -373,8 +421,18 @@ def test_the_command_line_runs_every_step_in_its_own_process(tmp_path, weights_p
     """As Xilinx's examples do: one quantizer per process (vai_q_pytorch keeps it in a process-wide GLOBAL_MAP)."""
     log = tmp_path / "calls.jsonl"
     out = tmp_path / "build"
-    argv = [str(ROOT / "quantize" / "vitis.py"), "ptq", "--images", str(TUM_DIR), "--size", "32x40", "--out",
-            str(out), "--weights", str(weights_path)]
+    argv = [
+        str(ROOT / "quantize" / "vitis.py"),
+        "ptq",
+        "--images",
+        str(TUM_DIR),
+        "--size",
+        "32x40",
+        "--out",
+        str(out),
+        "--weights",
+        str(weights_path),
+    ]
     proc, _ = _script(argv, tmp_path, env={"FAKE_NNDCT_LOG": str(log)})
     calls = [json.loads(line) for line in log.read_text().splitlines()]
     steps = {c["call"]: c["pid"] for c in calls if c["call"] in ("inspect", "export_quant_config", "export_xmodel")}

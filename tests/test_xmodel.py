@@ -4,10 +4,9 @@ The real files (data/xmodels, Apache-2.0, from Xilinx/Vitis-AI) are checked agai
 README and against an independent wire-format walk; the built ones cover what the real ones cannot (a deployable
 SuperPoint, pathological nesting). Mutated copies must either parse or raise XModelError, quickly.
 """
+
 import json
 import random
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,13 +15,12 @@ import pytest
 from google.protobuf import descriptor_pb2
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from xmodel_factory import superpoint_graph
 
 from superpoint_dpu.compile import xmodel as xm
-from superpoint_dpu.compile.inspect_xmodel import (BOARDS, deployment_verdict, format_summary, graph_inputs,
-                                                   to_json)
+from superpoint_dpu.compile.inspect_xmodel import BOARDS, deployment_verdict, format_summary, graph_inputs, to_json
 from superpoint_dpu.compile.xmodel import GraphProto, parse_xmodel, read_xmodel
-from superpoint_dpu.runtime.errors import ConfigError, SuperPointDpuError, XModelError
-from xmodel_factory import superpoint_graph
+from superpoint_dpu.core.errors import ConfigError, SuperPointDpuError, XModelError
 
 DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
 XMODELS = DATA / "xmodels"
@@ -72,10 +70,10 @@ def _fields(data: bytes):
             value, i = _varint(data, i)
         elif wire == 2:
             n, i = _varint(data, i)
-            value, i = data[i:i + n], i + n
+            value, i = data[i : i + n], i + n
         else:
             width = 8 if wire == 1 else 4
-            value, i = data[i:i + width], i + width
+            value, i = data[i : i + width], i + width
         yield number, value
 
 
@@ -107,8 +105,9 @@ def test_subgraph_tree_agrees_with_a_wire_walk(path, models, raw):
 # The real files
 
 
-@pytest.mark.parametrize("path, fingerprint, compiler", [(TF2_25, FP_25, "2.5.0"), (TF2_30, FP_30, "3.0.0")],
-                         ids=["vai25", "vai30"])
+@pytest.mark.parametrize(
+    "path, fingerprint, compiler", [(TF2_25, FP_25, "2.5.0"), (TF2_30, FP_30, "3.0.0")], ids=["vai25", "vai30"]
+)
 def test_tf2_custom_op(path, fingerprint, compiler, models):
     model = models[path.name]
     assert model.graph_name == "functional_1" and model.compiled and len(model.ops) == 26
@@ -140,8 +139,14 @@ def test_2_5_and_3_0_builds_are_told_apart(models):
     assert not any("fingerprint 0x" in p for p in v25.problems)
     assert v30.fingerprint_ok is False and v30.vitis_ai == "3.0/3.5"
     refusal = next(p for p in v30.problems if "fingerprint" in p)
-    for words in ("0x101000056010407", "0x101000016010407", "Vitis AI 3.0/3.5", "CHECK fingerprint fail",
-                  "killing the Python process", "Vitis AI 2.5 docker"):
+    for words in (
+        "0x101000056010407",
+        "0x101000016010407",
+        "Vitis AI 3.0/3.5",
+        "CHECK fingerprint fail",
+        "killing the Python process",
+        "Vitis AI 2.5 docker",
+    ):
         assert words in refusal
     assert deployment_verdict(models[TF2_30.name], "kv260", overlay_vitis_ai="3.0").fingerprint_ok is True
     assert deployment_verdict(models[TF2_25.name], "zcu104", overlay_vitis_ai="3.5").fingerprint_ok is False
@@ -165,15 +170,15 @@ def test_pointpillars(models):
     dpus = model.by_device("DPU")
     assert [s.dpu_fingerprint for s in dpus] == [FP_30, FP_30]
     assert [(t.name, t.shape, t.data_type, t.fix_point) for t in dpus[0].inputs] == [
-        ("VoxelNet__input_0_fix", (1, 12000, 100, 4), "XINT8", 6)]
+        ("VoxelNet__input_0_fix", (1, 12000, 100, 4), "XINT8", 6)
+    ]
     assert sorted((t.shape[-1], t.fix_point) for t in dpus[1].outputs) == [(12, 4), (18, 3), (42, 6)]
     assert all(t.shape[:3] == (1, 248, 216) for t in dpus[1].outputs)
     assert sorted(t.shape for t in model.graph_outputs) == [(1, 248, 216, 12), (1, 248, 216, 18), (1, 248, 216, 42)]
     assert all(t.data_type == "FLOAT32" for t in model.graph_outputs)
     scatter = model.subgraphs[3]
     assert {model.ops[n].type for n in scatter.all_ops} >= {"PPScatterV2", "transpose"}
-    assert sorted(t.name for t in scatter.inputs) == sorted(
-        [dpus[0].outputs[0].name, "VoxelNet__input_1"])
+    assert sorted(t.name for t in scatter.inputs) == sorted([dpus[0].outputs[0].name, "VoxelNet__input_1"])
     verdict = deployment_verdict(model, "kv260")
     assert not verdict.ok and verdict.fingerprint_ok is False
     assert any("custom op 'PPScatterV2'" in p and "buffer nobody fills" in p for p in verdict.problems)
@@ -186,11 +191,12 @@ def test_quantised_voxelnet_int(models):
     assert model.root.all_ops == tuple(model.ops)
     fixes = [op for op in model.ops.values() if op.type == "fix"]
     assert len(fixes) == 70
-    assert all(isinstance(op.attrs["fix_point"], int) and op.output.fix_point == op.attrs["fix_point"]
-               for op in fixes)
+    assert all(isinstance(op.attrs["fix_point"], int) and op.output.fix_point == op.attrs["fix_point"] for op in fixes)
     assert {op.attrs["round_mode"] for op in fixes} == {"DPU_ROUND"}
     assert [(t.name, t.shape, fp) for t, fp in graph_inputs(model)] == [
-        ("VoxelNet__input_0", (1, 12000, 100, 4), 6), ("VoxelNet__input_1", (1, 12000, 4), None)]
+        ("VoxelNet__input_0", (1, 12000, 100, 4), 6),
+        ("VoxelNet__input_1", (1, 12000, 4), None),
+    ]
     users = model.consumers()
     consts = [op for op in model.ops.values() if op.type == "const"]
     assert len(consts) == 46
@@ -332,8 +338,10 @@ def test_oversized_file_is_refused_without_reading_it(monkeypatch):
         read_xmodel(TF2_25)
 
 
-@pytest.mark.parametrize("depth, match", [(xm.MAX_SUBGRAPH_DEPTH + 5, "nested deeper than"),
-                                          (300, "not a readable xmodel|nested deeper than")])
+@pytest.mark.parametrize(
+    "depth, match",
+    [(xm.MAX_SUBGRAPH_DEPTH + 5, "nested deeper than"), (300, "not a readable xmodel|nested deeper than")],
+)
 def test_deep_subgraph_nesting_is_refused(depth, match):
     g = superpoint_graph()
     node = g.subg_root.subg_child[1]
@@ -361,7 +369,7 @@ def mutate(data: bytes, rng: random.Random) -> bytes:
 
     kind = rng.randrange(4)
     if kind == 0:
-        return bytes(out[:pos()])
+        return bytes(out[: pos()])
     if kind == 1:
         for _ in range(rng.randint(1, 8)):
             out[pos()] ^= 1 << rng.randrange(8)
@@ -370,7 +378,7 @@ def mutate(data: bytes, rng: random.Random) -> bytes:
         out[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
     else:
         at = pos()
-        del out[at:at + rng.randint(1, 16)]
+        del out[at : at + rng.randint(1, 16)]
     return bytes(out)
 
 
@@ -419,8 +427,13 @@ def _at(data: bytes, where) -> int:
 
 
 @settings(max_examples=300, deadline=1000, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(index=st.integers(0, len(REAL) - 1), kind=st.sampled_from(["truncate", "flip", "insert", "delete"]),
-       where=_POSITIONS, payload=st.binary(min_size=1, max_size=16), bit=st.integers(0, 7))
+@given(
+    index=st.integers(0, len(REAL) - 1),
+    kind=st.sampled_from(["truncate", "flip", "insert", "delete"]),
+    where=_POSITIONS,
+    payload=st.binary(min_size=1, max_size=16),
+    bit=st.integers(0, 7),
+)
 def test_hypothesis_mutations(raw, index, kind, where, payload, bit):
     data = bytearray(raw[REAL[index]])
     at = _at(data, where)
@@ -431,7 +444,7 @@ def test_hypothesis_mutations(raw, index, kind, where, payload, bit):
     elif kind == "insert":
         data[at:at] = payload
     else:
-        del data[at:at + len(payload)]
+        del data[at : at + len(payload)]
     parse_or_refuse(bytes(data))
 
 
@@ -448,7 +461,7 @@ def test_hypothesis_structural_edits(data):
         op = g.op_node[data.draw(st.integers(0, len(g.op_node) - 1))]
         if edit == "dims":
             del op.output_tensor.tensor_dim[:]
-            op.output_tensor.tensor_dim.extend(data.draw(st.lists(st.integers(-2 ** 31, 2 ** 31 - 1), max_size=5)))
+            op.output_tensor.tensor_dim.extend(data.draw(st.lists(st.integers(-(2**31), 2**31 - 1), max_size=5)))
         elif edit == "int":
             setattr(op.output_tensor, data.draw(st.sampled_from(_INT_FIELDS)), data.draw(st.integers(-9, 99)))
         elif edit == "device" and g.subg_root.subg_child:
@@ -472,5 +485,10 @@ def test_hypothesis_structural_edits(data):
 def test_reader_imports_nothing_heavy():
     from conftest import heavy_imports
 
-    assert heavy_imports(["superpoint_dpu.compile.xmodel", "superpoint_dpu.compile.inspect_xmodel"],
-                         ("cv2", "torch", "onnx", "onnxruntime", "tqdm", "matplotlib")) == []
+    assert (
+        heavy_imports(
+            ["superpoint_dpu.compile.xmodel", "superpoint_dpu.compile.inspect_xmodel"],
+            ("cv2", "torch", "onnx", "onnxruntime", "tqdm", "matplotlib"),
+        )
+        == []
+    )

@@ -3,6 +3,7 @@
 The same construction as tests/test_xmodel.py (no real SuperPoint xmodel can be stored here): a USER input, one
 DPU subgraph holding the two heads, and a CPU subgraph converting them to float (plus an optional softmax).
 """
+
 from pathlib import Path
 
 from superpoint_dpu.compile.xmodel import GraphProto
@@ -14,7 +15,7 @@ def _attr(entry, value) -> None:
     if isinstance(value, bool):
         entry.bool_value = value
     elif isinstance(value, int):
-        if value >= 2 ** 31:
+        if value >= 2**31:
             entry.uint64_value = value
         else:
             entry.int32_value = value
@@ -40,8 +41,17 @@ def _subgraph(parent, name, device, ops, **attrs):
     return s
 
 
-def superpoint_graph(h=480, w=640, fingerprint=FP_25, heads=(65, 256), softmax=True, swap=False,
-                     input_fix_point=6, fix_points=None, softmax_fix_point=None):
+def superpoint_graph(
+    h=480,
+    w=640,
+    fingerprint=FP_25,
+    heads=(65, 256),
+    softmax=True,
+    swap=False,
+    input_fix_point=6,
+    fix_points=None,
+    softmax_fix_point=None,
+):
     """A compiled-xmodel look-alike: USER image, one DPU subgraph with the heads, CPU fix2float (+ softmax,
     + float2fix to ``softmax_fix_point`` when given). ``fix_points`` maps a head's channel count to its fix point
     (default: 3 + 2 * position)."""

@@ -6,6 +6,7 @@ need it are skipped without it. The same checks as ``superpoint-dpu board-check`
 (make board-test) runs this file on the fake board ($SUPERPOINT_DPU_BOARD_SUITE_ON_FAKE=1), so that it cannot rot
 unseen.
 """
+
 import importlib.util
 import os
 from pathlib import Path
@@ -23,8 +24,8 @@ def _real_board() -> str:
         return "pynq_dpu is not installed (it exists only on the board)"
     if FAKES in Path(spec.origin).resolve().parents and not os.environ.get("SUPERPOINT_DPU_BOARD_SUITE_ON_FAKE"):
         return "pynq_dpu is the test fake"
+    from superpoint_dpu.core.errors import ConfigError
     from superpoint_dpu.overlays.boards import detect_board
-    from superpoint_dpu.runtime.errors import ConfigError
 
     try:
         detect_board()
@@ -64,9 +65,9 @@ def test_the_board_stack_is_the_one_the_fakes_mirror():
 
 
 def test_a_vitis_ai_3_xmodel_is_refused_before_vart_sees_it(overlay):
-    from superpoint_dpu.evaluation.data import sample_path
+    from superpoint_dpu.core.artifacts import sample_path
+    from superpoint_dpu.core.errors import XModelError
     from superpoint_dpu.runtime.dpu import DpuBackend
-    from superpoint_dpu.runtime.errors import XModelError
 
     with pytest.raises(XModelError, match="0x101000056010407"):
         DpuBackend(sample_path("xmodels", "tf2_custom_op_vai30_kv260.xmodel"), overlay=overlay)
@@ -80,8 +81,8 @@ def test_the_xmodel_passes_the_prechecks(xmodel):
 
 
 def test_one_runner_and_several_give_the_same_outputs(xmodel, overlay):
+    from superpoint_dpu.core.artifacts import sample_path
     from superpoint_dpu.evaluation.board_check import _threaded, encode_frames, load_frames, record_runs
-    from superpoint_dpu.evaluation.data import sample_path
     from superpoint_dpu.runtime.dpu import DpuBackend
     from superpoint_dpu.runtime.pipeline import SuperPoint
 
@@ -99,9 +100,8 @@ def test_one_runner_and_several_give_the_same_outputs(xmodel, overlay):
 def test_board_check_end_to_end(xmodel, tmp_path):
     from superpoint_dpu.evaluation.board_check import format_board_check, run_board_check
 
-    result = run_board_check(xmodel, max_frames=4, threads=2, record=tmp_path / "outputs.npz", rounds=1,
-                             min_pass_s=0.5)
+    result = run_board_check(xmodel, max_frames=4, threads=2, record=tmp_path / "outputs.npz", rounds=1, min_pass_s=0.5)
     print(format_board_check(result))
     assert result.threaded_identical and (tmp_path / "outputs.npz").is_file()
-    assert set(result.placements) == {"ps", "ps-sparse", "dpu"}
+    assert set(result.placements) == {"ps", "ps-sparse", "ps-int8"}
     assert all(r["serial_fps"] > 0 and r["keypoints"] > 0 for r in result.placements.values())

@@ -11,7 +11,8 @@ What it mirrors, and from where (Vitis-AI tag v2.5, ``VART`` = ``src/Vitis-AI-Ru
   not the one built with the programmed bitstream, XRT drives a DPU that is not there: ``FakeAbort`` at the first
   run (on a board: a hang, a crash or garbage). The fake pynq_dpu writes the conf and the files.
 - The fingerprint check happens on every job, in ``execute_async``, not at ``create_runner`` /
-  ``load_model``, so the first frame aborts: ``LOG_IF(FATAL, XLNX_ENABLE_FINGERPRINT_CHECK && !check_fingerprint)``, skipped when the
+  ``load_model``, so the first frame aborts: ``LOG_IF(FATAL, XLNX_ENABLE_FINGERPRINT_CHECK && !check_fingerprint)``,
+  skipped when the
   model's or the DPU's fingerprint is 0 (``dpu-runner/src/dpu_runner_base_imp.cpp@v2.5`` l. 648-683).
 - Tensors are xir.Tensor objects (``name``, ``dims`` NHWC, ``get_attr``, which aborts on a missing key); the
   outputs come in tensor-name order.
@@ -29,10 +30,12 @@ What the DPU computes, in this order of choice:
 ``network`` (a callable int8 NHWC input -> {output tensor name: int8 array}, set by a test);
 $FAKE_VART_REPLAY, an .npz of recorded runs (``input``, ``semi``, ``desc`` stacked; what board-check's
 ``--record`` and $FAKE_VART_RECORD write), looked up by the input's bytes, else the nearest recorded input
-within REPLAY_TOLERANCE (another OpenCV may resize differently), else an abort; $FAKE_VART_INT8_MODEL, an INT8 QDQ model run by the emulation backend (needs onnxruntime);
+within REPLAY_TOLERANCE (another OpenCV may resize differently), else an abort; $FAKE_VART_INT8_MODEL, an INT8 QDQ
+model run by the emulation backend (needs onnxruntime);
 else a deterministic function of the input. $FAKE_VART_PERTURB="TENSOR:INDEX:DELTA" (or ``perturb``) adds DELTA
 to one byte of one output of the first run, so tests can check that a bit-exactness report finds it.
 """
+
 import hashlib
 import os
 import threading
@@ -40,7 +43,6 @@ import time
 import weakref
 
 import numpy as np
-
 from xir import FakeAbort  # noqa: F401  (FakeAbort is this module's too, as tests use it)
 
 network = None
@@ -100,8 +102,10 @@ def _replay(path):
             same = [(float(np.abs(r - x[0]).mean()), k) for k, r in recorded.items() if r.shape == x[0].shape]
             distance, key = min(same) if same else (np.inf, None)
             if distance > REPLAY_TOLERANCE:
-                raise FakeAbort(f"the replayed DPU has no recorded output for this input (nearest: mean difference "
-                                f"{distance:.2f} steps) in {path}: record it again on the host (make board-test)")
+                raise FakeAbort(
+                    f"the replayed DPU has no recorded output for this input (nearest: mean difference "
+                    f"{distance:.2f} steps) in {path}: record it again on the host (make board-test)"
+                )
         return {t.name: runs[key][ROLES[t.dims[-1]]][None] for t in outputs}
 
     return compute
@@ -120,7 +124,7 @@ def _emulated(path):
 
 
 def _default_network(x, outputs):
-    seed = int(np.abs(x.astype(np.int64)).sum()) % (2 ** 32)
+    seed = int(np.abs(x.astype(np.int64)).sum()) % (2**32)
     rng = np.random.default_rng(seed)
     return {t.name: rng.integers(-128, 128, size=t.dims, dtype=np.int8) for t in outputs}
 
@@ -203,14 +207,18 @@ class Runner:
     def _check_hardware(self):
         xclbin = _configured_xclbin()
         if xclbin is None or not _same_file(xclbin, programmed["xclbin"]):
-            raise FakeAbort(f"/etc/vart.conf names {xclbin}, which is not the .xclbin of the programmed bitstream "
-                            f"{programmed['bitstream']}: XRT drives a DPU that is not there (hang or crash)")
+            raise FakeAbort(
+                f"/etc/vart.conf names {xclbin}, which is not the .xclbin of the programmed bitstream "
+                f"{programmed['bitstream']}: XRT drives a DPU that is not there (hang or crash)"
+            )
         model = self._node.attrs.get("dpu_fingerprint", 0)
         dpu = programmed["fingerprint"] or 0
         enabled = os.environ.get("XLNX_ENABLE_FINGERPRINT_CHECK", "1") != "0"
         if enabled and model and dpu and model != dpu:
-            raise FakeAbort(f"CHECK fingerprint fail ! model_fingerprint 0x{model:x} dpu_fingerprint 0x{dpu:x}; "
-                            "fingerprint check failure. (process aborts)")
+            raise FakeAbort(
+                f"CHECK fingerprint fail ! model_fingerprint 0x{model:x} dpu_fingerprint 0x{dpu:x}; "
+                "fingerprint check failure. (process aborts)"
+            )
 
     def _network(self):
         if network is not None:
@@ -231,21 +239,26 @@ class Runner:
             raise FakeAbort("Check failed: my_input_.empty(): two execute_async calls on one runner (process aborts)")
         try:
             if self._graph() is None:  # the kernel reads its subgraph on every run
-                raise FakeAbort(f"the runner of subgraph {self._node.name} runs after its xir.Graph was freed: keep "
-                                "the Graph alive as long as its runners (use after free: crash or garbage)")
+                raise FakeAbort(
+                    f"the runner of subgraph {self._node.name} runs after its xir.Graph was freed: keep "
+                    "the Graph alive as long as its runners (use after free: crash or garbage)"
+                )
             self._check_hardware()
             time.sleep(0.001)  # the DPU works; the GIL is released
             x = inputs[0]
             if x.dtype == np.float32:  # truncation; out of range is undefined in C++, here it wraps
                 fp = self._inputs[0].get_attr("fix_point")
-                x = (x * 2.0 ** fp).astype(np.int64).astype(np.int8)
+                x = (x * 2.0**fp).astype(np.int64).astype(np.int8)
             elif x.dtype == np.int16:  # raw bytes, cut to the int8 tensor's size
-                x = np.frombuffer(x.tobytes(), np.int8)[:x.size]
+                x = np.frombuffer(x.tobytes(), np.int8)[: x.size]
             x = np.ascontiguousarray(x.reshape(self._inputs[0].dims).astype(np.int8))
             result = self._network()(x, self._outputs)
             if os.environ.get("FAKE_VART_RECORD"):
-                _record(os.environ["FAKE_VART_RECORD"], x,
-                        {ROLES[t.dims[-1]]: np.asarray(result[t.name], np.int8) for t in self._outputs})
+                _record(
+                    os.environ["FAKE_VART_RECORD"],
+                    x,
+                    {ROLES[t.dims[-1]]: np.asarray(result[t.name], np.int8) for t in self._outputs},
+                )
             change = _perturbation()
             for buf, t in zip(outputs, self._outputs):
                 q = np.array(result[t.name], np.int8).reshape(t.dims)
@@ -256,7 +269,7 @@ class Runner:
                 if buf.dtype == np.float32:
                     target[:] = (q.astype(np.float32) * np.float32(2.0 ** -t.get_attr("fix_point"))).reshape(-1)
                 elif buf.dtype == np.int16:
-                    target.view(np.int8)[:q.size] = q.reshape(-1)
+                    target.view(np.int8)[: q.size] = q.reshape(-1)
                 else:
                     target[:] = q.reshape(-1)
             self.calls += 1
@@ -266,7 +279,9 @@ class Runner:
 
     def wait(self, job):
         if not isinstance(job, (tuple, list)) or len(job) != 2:
-            raise TypeError("wait(): incompatible function arguments; it takes the (job_id, status) pair that "
-                            "execute_async returned")
+            raise TypeError(
+                "wait(): incompatible function arguments; it takes the (job_id, status) pair that "
+                "execute_async returned"
+            )
         self.waited.append(job[0])
         return 0

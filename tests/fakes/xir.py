@@ -13,6 +13,7 @@ What it mirrors, and from where (Vitis-AI tag v2.5, ``VART`` = ``src/Vitis-AI-Ru
   exception (``VART/xir/src/xir/tensor/tensor_imp.cpp@v2.5`` l. 123-127; the subgraph's is the same check):
   ``FakeAbort``, a BaseException that no ``except Exception`` catches. Call ``has_attr`` first.
 """
+
 from superpoint_dpu.compile.xmodel import read_xmodel
 
 

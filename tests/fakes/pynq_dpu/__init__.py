@@ -18,6 +18,7 @@ The board's files live under $FAKE_BOARD_ROOT (default: a fresh temporary folder
 ``etc/vart.conf``, which starts out naming ``usr/lib/dpu.xclbin``. A fake bitstream whose text holds
 ``fingerprint=0x...`` programs a DPU of that fingerprint; any other programs FINGERPRINT.
 """
+
 import os
 import re
 import shutil

@@ -29,6 +29,7 @@ Sources (Vitis-AI tag v2.5, ``VAIQ`` = ``src/Vitis-AI-Quantizer/vai_q_pytorch``)
 
 ``export_xmodel`` writes a copy of the real quantised xmodel data/xmodels/VoxelNet_int_vai30.xmodel.
 """
+
 import json
 import os
 import shutil
@@ -111,10 +112,14 @@ class Recorder(nn.Module):
 
     def forward(self, *inputs):
         if self.device is not None and inputs[0].device.type != self.device.type:
-            raise TypeError("Device of quantizer is {}, device of model and data should match device of "
-                            "quantizer".format(self.device.type))
-        self.forwards.append({"batch": int(inputs[0].shape[0]), "training": self.training,
-                              "device": inputs[0].device.type})
+            raise TypeError(
+                "Device of quantizer is {}, device of model and data should match device of quantizer".format(
+                    self.device.type
+                )
+            )
+        self.forwards.append(
+            {"batch": int(inputs[0].shape[0]), "training": self.training, "device": inputs[0].device.type}
+        )
         record(self.label + ".forward", batch=int(inputs[0].shape[0]), training=self.training)
         return self.module(*inputs)
 
@@ -140,8 +145,9 @@ class Processor(object):
         self.device = effective_device(device)
         os.makedirs(str(output_dir), exist_ok=True)
         if quant_mode not in ("calib", "test"):
-            screen("ERROR", "quant_mode supported values are 'calib' and 'test'. Change it to 'calib' as "
-                            "calibration mode")
+            screen(
+                "ERROR", "quant_mode supported values are 'calib' and 'test'. Change it to 'calib' as calibration mode"
+            )
             quant_mode = "calib"
         self.quant_mode = quant_mode
         self.output_dir = str(output_dir)
@@ -162,14 +168,20 @@ def check_exact_classes(module):
     for name, sub in module.named_modules():
         for cls in QUANTISABLE:
             if isinstance(sub, cls) and type(sub) is not cls:
-                raise ValueError("{} is a quantized operation, please re-implement your op as a nn.Module "
-                                 "(Node: {})".format(cls.__name__, name))
+                raise ValueError(
+                    "{} is a quantized operation, please re-implement your op as a nn.Module (Node: {})".format(
+                        cls.__name__, name
+                    )
+                )
 
 
 def check_single_use(module, inputs):
     counts = {}
-    hooks = [sub.register_forward_hook(lambda m, i, o, key=name: counts.__setitem__(key, counts.get(key, 0) + 1))
-             for name, sub in module.named_modules() if not list(sub.children())]
+    hooks = [
+        sub.register_forward_hook(lambda m, i, o, key=name: counts.__setitem__(key, counts.get(key, 0) + 1))
+        for name, sub in module.named_modules()
+        if not list(sub.children())
+    ]
     try:
         with torch.no_grad():
             module(*as_tuple(inputs))
@@ -178,9 +190,11 @@ def check_single_use(module, inputs):
             hook.remove()
     reused = sorted(name for name, n in counts.items() if n > 1)
     if reused:
-        raise ValueError('Quantized module "{}" has been called multiple times in forward pass. If you want to '
-                         'share quantized parameters in multiple calls, call trainable_model with '
-                         '"allow_reused_module=True"'.format(reused[0]))
+        raise ValueError(
+            'Quantized module "{}" has been called multiple times in forward pass. If you want to '
+            "share quantized parameters in multiple calls, call trainable_model with "
+            '"allow_reused_module=True"'.format(reused[0])
+        )
 
 
 class QatProcessor(object):
@@ -233,8 +247,10 @@ class QatProcessor(object):
         if not hasattr(self, "_qprocessor"):
             raise RuntimeError('Must call "deployable_model" first.')
         if next(self._qprocessor.quant_model.parameters()).device != torch.device("cpu"):
-            raise ValueError("Xmodel can only be exported in cpu mode,use deployable_model(src_dir, "
-                             "used_for_xmodel=True) to get a cpu model.")
+            raise ValueError(
+                "Xmodel can only be exported in cpu mode,use deployable_model(src_dir, "
+                "used_for_xmodel=True) to get a cpu model."
+            )
         record("export_xmodel", output_dir=str(output_dir), deploy_check=deploy_check)
         write_xmodel(output_dir, self._model, self._qprocessor.quant_model.forwards)
 

@@ -3,6 +3,7 @@
 for the behaviours). 2.5's ``torch_quantizer`` has no ``target`` parameter (it appears in 3.0), so passing one is
 the TypeError the real one raises. ``TORCH_QUANTIZER_PARAMETERS`` records the 2.5 parameter names, in order.
 """
+
 import json
 import os
 from pathlib import Path
@@ -11,9 +12,21 @@ import torch
 
 from . import FT_PARAM, QUANT_INFO, Processor, QatProcessor, as_tuple, check_args, record, screen, write_xmodel  # noqa: F401
 
-TORCH_QUANTIZER_PARAMETERS = ("quant_mode", "module", "input_args", "state_dict_file", "output_dir", "bitwidth",
-                              "mix_bit", "device", "lstm", "app_deploy", "qat_proc", "custom_quant_ops",
-                              "quant_config_file")
+TORCH_QUANTIZER_PARAMETERS = (
+    "quant_mode",
+    "module",
+    "input_args",
+    "state_dict_file",
+    "output_dir",
+    "bitwidth",
+    "mix_bit",
+    "device",
+    "lstm",
+    "app_deploy",
+    "qat_proc",
+    "custom_quant_ops",
+    "quant_config_file",
+)
 INSPECT_PARAMETERS = ("module", "input_args", "device", "output_dir", "verbose_level", "image_format")
 # quant_aware_training.py@v2.5: bitwidth has no default there (3.0 gives it 8)
 QAT_PROCESSOR_PARAMETERS = ("model", "inputs", "bitwidth", "mix_bit", "device")
@@ -23,9 +36,22 @@ DPU_NAMES = {0x101000016010407: "DPUCZDX8G_ISA1_B4096"}
 
 
 class torch_quantizer(object):
-    def __init__(self, quant_mode, module, input_args=None, state_dict_file=None, output_dir="quantize_result",
-                 bitwidth=None, mix_bit=False, device=torch.device("cuda"), lstm=False, app_deploy="CV",
-                 qat_proc=False, custom_quant_ops=None, quant_config_file=None):
+    def __init__(
+        self,
+        quant_mode,
+        module,
+        input_args=None,
+        state_dict_file=None,
+        output_dir="quantize_result",
+        bitwidth=None,
+        mix_bit=False,
+        device=torch.device("cuda"),
+        lstm=False,
+        app_deploy="CV",
+        qat_proc=False,
+        custom_quant_ops=None,
+        quant_config_file=None,
+    ):
         if bitwidth is None and quant_config_file is None:
             bitwidth = 8
         self.processor = Processor(quant_mode, module, input_args, output_dir, device)
@@ -33,9 +59,15 @@ class torch_quantizer(object):
         self.output_dir = self.processor.output_dir
         self.module = self.processor.module
         self._finetuned = False
-        record("torch_quantizer", quant_mode=self.quant_mode, module=type(module).__name__,
-               output_dir=self.output_dir, bitwidth=bitwidth, device=self.processor.device.type,
-               batch=int(as_tuple(self.processor.inputs)[0].shape[0]))
+        record(
+            "torch_quantizer",
+            quant_mode=self.quant_mode,
+            module=type(module).__name__,
+            output_dir=self.output_dir,
+            bitwidth=bitwidth,
+            device=self.processor.device.type,
+            batch=int(as_tuple(self.processor.inputs)[0].shape[0]),
+        )
 
     @property
     def quant_model(self):
@@ -55,8 +87,11 @@ class torch_quantizer(object):
         if self.quant_mode != "test":
             return
         if not os.path.isfile(os.path.join(self.output_dir, FT_PARAM)) or not self.processor.info["fast_finetuned"]:
-            screen("ERROR", "Fast finetuned parameter file does not exist. Please check calibration with fast "
-                            "finetune is done or not.")
+            screen(
+                "ERROR",
+                "Fast finetuned parameter file does not exist. Please check calibration with fast "
+                "finetune is done or not.",
+            )
             raise SystemExit(2)
 
     def export_quant_config(self):
@@ -82,15 +117,27 @@ class Inspector(object):
             self.dpu_name = name_or_fingerprint
         record("Inspector", target=name_or_fingerprint)
 
-    def inspect(self, module, input_args, device=torch.device("cuda"), output_dir="quantize_result",
-                verbose_level=1, image_format=None):
+    def inspect(
+        self,
+        module,
+        input_args,
+        device=torch.device("cuda"),
+        output_dir="quantize_result",
+        verbose_level=1,
+        image_format=None,
+    ):
         check_args(module, input_args)
         if device.type == "cuda" and not torch.cuda.is_available():  # no CPU fallback here, unlike torch_quantizer
-            raise RuntimeError("Attempting to deserialize object on a CUDA device but torch.cuda.is_available() "
-                               "is False")
+            raise RuntimeError(
+                "Attempting to deserialize object on a CUDA device but torch.cuda.is_available() is False"
+            )
         torch.jit.trace(module, as_tuple(input_args), check_trace=False)
-        record("inspect", output_dir=str(output_dir), image_format=image_format,
-               batch=int(as_tuple(input_args)[0].shape[0]))
+        record(
+            "inspect",
+            output_dir=str(output_dir),
+            image_format=image_format,
+            batch=int(as_tuple(input_args)[0].shape[0]),
+        )
         os.makedirs(str(output_dir), exist_ok=True)
         report = Path(output_dir, "inspect_{}.txt".format(self.dpu_name))
         report.write_text("# The operators and the devices they are assigned to\nall operations assigned to DPU\n")

@@ -1,16 +1,17 @@
-"""Reading images and writing results atomically (temp file in the same folder, then rename)."""
+"""Reading images and writing results atomically (temp file in the same folder, then rename).
+
+Imports only the standard library and numpy at import (OpenCV inside the image functions), so the Vitis AI docker
+and the overlay code can use ``PathLike`` and the atomic writers."""
+
 import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Union
 
-import cv2
 import numpy as np
 
 from .errors import ImageError
-
-PathLike = Union[str, os.PathLike]
+from .pathlike import PathLike
 
 
 def read_image(path: PathLike) -> np.ndarray:
@@ -19,6 +20,8 @@ def read_image(path: PathLike) -> np.ndarray:
     if not path.is_file():
         raise ImageError(f"image file {path} does not exist")
     data = np.fromfile(str(path), dtype=np.uint8)
+    import cv2
+
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:
         raise ImageError(
@@ -56,6 +59,8 @@ def write_json_atomic(path: PathLike, obj) -> Path:
 def write_image_atomic(path: PathLike, image: np.ndarray) -> Path:
     """Encode ``image`` by the file's extension (PNG, JPEG, ...) and write it atomically."""
     path = Path(path)
+    import cv2
+
     ok, encoded = cv2.imencode(path.suffix or ".png", image)
     if not ok:
         raise ImageError(f"OpenCV cannot encode an image as {path.suffix!r}; use .png or .jpg")

@@ -1,4 +1,5 @@
 """Mutual-nearest-neighbour matching of L2 descriptors, with optional ratio test and distance cap."""
+
 from dataclasses import dataclass
 from typing import Optional
 
@@ -24,8 +25,13 @@ def squared_distances(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
     return np.maximum(sq, 0.0, out=sq)
 
 
-def match_descriptors(d1: np.ndarray, d2: np.ndarray, mutual: bool = True, ratio: Optional[float] = None,
-                      max_distance: Optional[float] = None) -> Matches:
+def match_descriptors(
+    d1: np.ndarray,
+    d2: np.ndarray,
+    mutual: bool = True,
+    ratio: Optional[float] = None,
+    max_distance: Optional[float] = None,
+) -> Matches:
     """Nearest neighbour of each row of d1 in d2; kept if mutual (optional), passing Lowe's
     ratio test d_1st < ratio * d_2nd (optional) and d_1st <= max_distance (optional)."""
     d1 = np.asarray(d1)

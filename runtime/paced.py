@@ -10,14 +10,16 @@ returns them after holding the call for a fixed stage time, sleeping with the GI
 thread waiting on a DPU job does. The
 post-processing, the pipeline and the streaming code that run on these outputs are the real ones.
 
-Used by ``bench softmax --pace``; nothing else in the runtime knows about it.
+It follows the backend contract (core/contract.py) like every other backend, so it lives with them; ``bench
+softmax --pace`` and the tests of placement ``auto`` use it, the pipeline does not know it is paced.
 """
+
 import time
 from typing import Dict, Tuple
 
 import numpy as np
 
-from ..runtime.errors import ConfigError
+from ..core.errors import ConfigError
 
 
 def _key(x: np.ndarray) -> Tuple[Tuple[int, ...], bytes]:
@@ -37,10 +39,11 @@ class PacedBackend:
             raise ConfigError(f"the paced stage time must be a positive number of seconds, got {stage_s!r}")
         self.inner = inner
         self.stage_s = float(stage_s)
-        self.name = f"{getattr(inner, 'name', type(inner).__name__)} paced {1e3 * self.stage_s:g} ms"
+        self.name = f"{inner.name} paced {1e3 * self.stage_s:g} ms"
         self.input = inner.input
         self.outputs = inner.outputs
-        self.fixed_size = getattr(inner, "fixed_size", None)
+        self.fixed_size = inner.fixed_size
+        self.softmax = inner.softmax
         self.misses = 0
         self.late = 0
         self._cache: Dict[Tuple[Tuple[int, ...], bytes], Dict[str, np.ndarray]] = {}
@@ -76,8 +79,10 @@ def paced_stage_s(pace, height: int, width: int, paper_table) -> float:
         row = paper_table.get((height, width))
         if row is None:
             sizes = ", ".join(f"{h}x{w}" for h, w in sorted(paper_table))
-            raise ConfigError(f"--pace paper knows the paper's sizes only ({sizes}), not {height}x{width}; "
-                              f"give the stage time in milliseconds instead (--pace 17)")
+            raise ConfigError(
+                f"--pace paper knows the paper's sizes only ({sizes}), not {height}x{width}; "
+                f"give the stage time in milliseconds instead (--pace 17)"
+            )
         return 1.0 / row[2]
     try:
         ms = float(pace)

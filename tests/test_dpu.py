@@ -1,4 +1,5 @@
 """DpuBackend on fake pynq_dpu / vart / xir modules (tests/fakes), built from the real sources (docs/TOOLCHAIN.md)."""
+
 import gc
 import sys
 import threading
@@ -6,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import BOAT, DATA, INT8_SIZE
-from superpoint_dpu.runtime.errors import BackendError, MissingDependencyError, XModelError
-from superpoint_dpu.runtime.fixed_point import cpu_softmax
-from superpoint_dpu.runtime.io import read_image
+from xmodel_factory import FP_30, write_superpoint_xmodel
+
+from superpoint_dpu.core.errors import BackendError, MissingDependencyError, XModelError
+from superpoint_dpu.core.fixed_point import cpu_softmax
+from superpoint_dpu.core.io import read_image
 from superpoint_dpu.runtime.pipeline import SuperPoint
 from superpoint_dpu.runtime.preprocess import fit_to_size, preprocess
-from xmodel_factory import FP_30, write_superpoint_xmodel
 
 H, W = INT8_SIZE
 
@@ -22,19 +23,27 @@ H, W = INT8_SIZE
 def emulation(int8_model):
     from superpoint_dpu.runtime.emulation import EmulationBackend
 
-    return EmulationBackend(int8_model.model, softmax_in_model=True)
+    return EmulationBackend(int8_model.model)
 
 
 def _xmodel(tmp_path, emu, **options):
     """A compiled-xmodel look-alike with the emulation model's fix points; desc sorts before semi by name."""
     fix_points = {65: emu.outputs["semi"].fix_point, 256: emu.outputs["desc"].fix_point}
     options.setdefault("softmax_fix_point", 7)
-    return write_superpoint_xmodel(tmp_path / "superpoint.xmodel", h=H, w=W, swap=True, fix_points=fix_points,
-                                   input_fix_point=emu.input.fix_point, **options)
+    return write_superpoint_xmodel(
+        tmp_path / "superpoint.xmodel",
+        h=H,
+        w=W,
+        swap=True,
+        fix_points=fix_points,
+        input_fix_point=emu.input.fix_point,
+        **options,
+    )
 
 
 def _dpu_runs(vart, emu):
     """The fake DPU computes what the emulation computes (head0 = desc, head1 = semi, as swap=True names them)."""
+
     def network(x):
         out = emu.run(x)
         return {"head0_download": out["desc"], "head1_download": out["semi"]}
@@ -56,13 +65,18 @@ def test_dpu_backend_gives_the_emulation_features_for_every_placement(fakes, emu
 
     pynq_dpu, vart = fakes
     _dpu_runs(vart, emulation)
-    dpu = DpuBackend(_xmodel(tmp_path, emulation), softmax_in_model=True)
-    assert (dpu.input.shape, dpu.input.dtype, dpu.input.fix_point) == \
-        (emulation.input.shape, emulation.input.dtype, emulation.input.fix_point)
+    dpu = DpuBackend(_xmodel(tmp_path, emulation))
+    assert (dpu.input.shape, dpu.input.dtype, dpu.input.fix_point) == (
+        emulation.input.shape,
+        emulation.input.dtype,
+        emulation.input.fix_point,
+    )
     for role in ("semi", "desc"):
-        assert (dpu.outputs[role].shape, dpu.outputs[role].fix_point) == \
-            (emulation.outputs[role].shape, emulation.outputs[role].fix_point)
-    placements = ("ps", "ps-sparse", "dpu")
+        assert (dpu.outputs[role].shape, dpu.outputs[role].fix_point) == (
+            emulation.outputs[role].shape,
+            emulation.outputs[role].fix_point,
+        )
+    placements = ("ps", "ps-sparse", "ps-int8", "dpu")  # dpu: the alias of ps-int8
     for name in ("1.png", "2.png"):
         ours = SuperPoint(dpu).detect_placements(_image(name), placements)
         ref = SuperPoint(emulation).detect_placements(_image(name), placements)
@@ -82,18 +96,21 @@ def test_dpu_softmax_follows_the_xmodel_and_says_what_ran(fakes, emulation, tmp_
     _dpu_runs(vart, emulation)
     x = _x(emulation)
     semi_fp = emulation.outputs["semi"].fix_point
-    fixed = DpuBackend(_xmodel(tmp_path, emulation, softmax_fix_point=6), softmax_in_model=True)
-    np.testing.assert_array_equal(fixed.run(x)["prob"], cpu_softmax(emulation.run(x)["semi"], semi_fp, 6))
-    assert fixed.outputs["prob"].fix_point == 6
-    floating = DpuBackend(_xmodel(tmp_path, emulation, softmax_fix_point=None), softmax_in_model=True)
-    prob = floating.run(x)["prob"]
-    assert prob.dtype == np.float32 and floating.outputs["prob"].fix_point is None
+    semi = emulation.run(x)["semi"]
+    fixed = DpuBackend(_xmodel(tmp_path, emulation, softmax_fix_point=6))
+    assert set(fixed.run(x)) == {"semi", "desc"}  # the backend returns the raw heads only, for every placement
+    np.testing.assert_array_equal(fixed.softmax(fixed.run(x)["semi"]), cpu_softmax(semi, semi_fp, 6))
+    assert fixed.softmax.fix_point_out == 6
+    floating = DpuBackend(_xmodel(tmp_path, emulation, softmax_fix_point=None))
+    prob = floating.softmax(floating.run(x)["semi"])
+    assert prob.dtype == np.float32 and floating.softmax.fix_point_out is None
     np.testing.assert_allclose(prob.sum(-1), 1.0, atol=1e-5)
-    bare = DpuBackend(_xmodel(tmp_path, emulation, softmax=False), softmax_in_model=True)
+    bare = DpuBackend(_xmodel(tmp_path, emulation, softmax=False))
     assert "has no softmax" in bare.notes[-1] and "model-zoo recipe" in bare.notes[-1]
-    np.testing.assert_array_equal(bare.run(x)["prob"], cpu_softmax(emulation.run(x)["semi"], semi_fp, 7))
-    plain = DpuBackend(_xmodel(tmp_path, emulation))
-    assert "prob" not in plain.run(x)
+    np.testing.assert_array_equal(bare.softmax(semi), cpu_softmax(semi, semi_fp, 7))
+    for sp in (SuperPoint(fixed, softmax="ps-int8"), SuperPoint(floating, softmax="ps-int8")):
+        feats = sp.detect(_image())
+        assert len(feats) > 50 and feats.softmax == "ps-int8"
 
 
 def test_wrong_fingerprint_is_refused_before_vart_sees_it(fakes, emulation, tmp_path):
@@ -271,8 +288,13 @@ def test_float32_buffers_would_truncate_and_overflow(fakes, emulation, tmp_path)
     """Why the backend quantises on the host: VART's float32 path maps pixel 1.0 at fix point 7 to -128."""
     pynq_dpu, vart = fakes
     seen = []
-    vart.network = lambda x: seen.append(x.copy()) or {"head0_download": np.zeros((1, H // 8, W // 8, 256), np.int8),
-                                                       "head1_download": np.zeros((1, H // 8, W // 8, 65), np.int8)}
+    vart.network = lambda x: (
+        seen.append(x.copy())
+        or {
+            "head0_download": np.zeros((1, H // 8, W // 8, 256), np.int8),
+            "head1_download": np.zeros((1, H // 8, W // 8, 65), np.int8),
+        }
+    )
     overlay = pynq_dpu.DpuOverlay(str(tmp_path / "dpu.bit"))
     overlay.load_model(str(write_superpoint_xmodel(tmp_path / "s.xmodel", h=H, w=W, swap=True, input_fix_point=7)))
     runner = overlay.runner
@@ -323,14 +345,15 @@ def test_dpu_backend_by_name(fakes, emulation, tmp_path):
 
     _, vart = fakes
     _dpu_runs(vart, emulation)
-    backend = make_backend("dpu", model=_xmodel(tmp_path, emulation), softmax_in_model=True)
-    assert backend.name == "dpu" and "prob" in backend.outputs
+    backend = make_backend("dpu", model=_xmodel(tmp_path, emulation))
+    assert backend.name == "dpu" and backend.softmax is not None and set(backend.outputs) == {"semi", "desc"}
     with pytest.raises(BackendError, match="needs --model"):
         make_backend("dpu")
 
 
-def test_choose_backend_takes_the_dpu_on_a_board_and_the_emulation_elsewhere(fakes, emulation, tmp_path,
-                                                                            monkeypatch, int8_model):
+def test_choose_backend_takes_the_dpu_on_a_board_and_the_emulation_elsewhere(
+    fakes, emulation, tmp_path, monkeypatch, int8_model
+):
     from superpoint_dpu.runtime.choose import choose_backend
 
     monkeypatch.setenv("FAKE_VART_INT8_MODEL", str(int8_model.model))

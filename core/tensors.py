@@ -1,4 +1,5 @@
 """Backend tensor metadata and the one place where NCHW (model code) becomes NHWC (backends)."""
+
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -19,7 +20,7 @@ class TensorInfo:
 
     @property
     def scale(self) -> float:
-        return 1.0 if self.fix_point is None else 2.0 ** -self.fix_point
+        return 1.0 if self.fix_point is None else 2.0**-self.fix_point
 
 
 def nchw_to_nhwc(array: np.ndarray) -> np.ndarray:
@@ -36,4 +37,4 @@ def dequantize(array: np.ndarray, fix_point: Optional[int]) -> np.ndarray:
     """float32 values of a backend tensor (int8 with its fix point, or float as it is)."""
     if fix_point is None:
         return array.astype(np.float32, copy=False)
-    return array.astype(np.float32) * np.float32(2.0 ** -fix_point)
+    return array.astype(np.float32) * np.float32(2.0**-fix_point)

@@ -1,5 +1,6 @@
 """PEP 562 lazy exports for package __init__ files: a name is imported from its module on first use,
 so importing one submodule (on the board, in the Vitis AI docker) pulls in nothing else."""
+
 import importlib
 
 

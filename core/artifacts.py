@@ -1,0 +1,58 @@
+"""Where the project's files live: the cache of derived artifacts with its one key recipe, and the bundled data.
+
+Derived artifacts (the FP32 ONNX export of a weights file at a size, the INT8 model of the default recipe, an
+INT8 model re-targeted to another size, homographic-adaptation labels) are cached under ``cache_dir()`` at
+``artifact_path(kind, key, name)``, where ``key = cache_key(...)`` digests everything the artifact depends on
+(the weights' sha256, the recipe, the size). The code that makes each artifact lives with what it makes
+(models/export.py, quantize/ptq.py, quantize/resize.py); only the folder and the key recipe are here, so that the
+board-side runtime can find an export without importing the quantiser.
+"""
+
+import hashlib
+import os
+from pathlib import Path
+
+from .errors import SuperPointDpuError
+from .pathlike import PathLike
+
+CACHE_ENV = "SUPERPOINT_DPU_CACHE"
+DATA_DIR = Path(__file__).resolve().parents[1] / "data"  # data/ of a checkout, superpoint_dpu/data of a wheel
+
+
+def cache_dir() -> Path:
+    """The folder for fetched weights and derived models ($SUPERPOINT_DPU_CACHE, else $XDG_CACHE_HOME or ~/.cache)."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "superpoint-dpu"
+
+
+def sha256_of(path: PathLike) -> str:
+    """The sha256 of a file's bytes, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(str(path), "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def cache_key(*parts: str) -> str:
+    """The 16-hex-digit key of an artifact made from ``parts`` (digests, a recipe's repr, a size)."""
+    return hashlib.sha256("".join(parts).encode()).hexdigest()[:16]
+
+
+def artifact_path(kind: str, key: str, name: str) -> Path:
+    """cache_dir()/kind/superpoint-KEY-NAME, e.g. ("onnx", key, "480x640.onnx")."""
+    return cache_dir() / kind / f"superpoint-{key}-{name}"
+
+
+def sample_path(*parts: str) -> Path:
+    """A file or folder of the bundled sample data; a clear error where the installation lacks it."""
+    path = DATA_DIR.joinpath(*parts)
+    if not path.exists():
+        raise SuperPointDpuError(
+            f"sample data {path} is not there (it ships in the package as superpoint_dpu/data, and this "
+            f"installation lacks it); reinstall superpoint-dpu, or pass your own files instead"
+        )
+    return path

@@ -1,0 +1,55 @@
+"""What and how to train (``QatConfig``), and what a run gives (``QatResult``)."""
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Tuple
+
+from ...core.errors import ConfigError
+from .bits import parse_bits
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+@dataclass
+class QatConfig:
+    """What and how to train. ``size`` (H, W) multiples of 8; ``device`` "cpu" or "cuda"."""
+
+    bits: str = "8"
+    steps: int = 200
+    batch: int = 2
+    size: Tuple[int, int] = (240, 320)
+    lr: float = 1e-4
+    fix_point_lr: float = 5e-3
+    lr_schedule: str = "constant"
+    distill: float = 1.0  # re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
+    descriptor_weight: float = 1.0
+    positive_margin: float = 1.0
+    negative_margin: float = 0.2
+    calibration_images: int = 4
+    checkpoint_every: int = 25
+    seed: int = 0
+    device: str = "cpu"
+    warp: Dict = field(
+        default_factory=lambda: {"scale": 0.15, "rotation_deg": 15.0, "perspective": 0.08, "translation": 0.08}
+    )
+
+    def __post_init__(self):
+        parse_bits(self.bits)
+        self.size = tuple(int(v) for v in self.size)
+        if self.size[0] % 8 or self.size[1] % 8 or min(self.size) < 32:
+            raise ConfigError(f"the training size must be multiples of 8 and at least 32x32, got {self.size}")
+        if self.steps < 0 or self.batch < 1:
+            raise ConfigError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.device not in ("cpu", "cuda"):
+            raise ConfigError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+
+
+@dataclass
+class QatResult:
+    checkpoint: str
+    steps: int
+    seconds: float
+    losses: List[Dict[str, float]]
+    fix_points: Dict[str, int]
+    shift_moves: List[str]

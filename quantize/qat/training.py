@@ -1,0 +1,165 @@
+"""The training loop (``train``): resumable, checkpointed every ``checkpoint_every`` steps, shift limits enforced after
+every optimiser step."""
+
+import math
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from ...core.errors import ConfigError
+from .bits import parse_bits
+from .checkpoints import _same_run, load_qat_model, read_checkpoint, save_checkpoint
+from .config import QatConfig, QatResult
+from .init import qat_from_float
+from .losses import make_batch, qat_losses
+
+
+def lr_factor(config: QatConfig, step: int) -> float:
+    """The multiplier of both learning rates at ``step`` (0-based) of ``config.steps``.
+
+    "cosine" anneals from 1 to 0 over the run, so the last steps barely move the weights or the fix
+    points. At 200 steps it did not beat "constant" (docs/QAT.md); it is there for longer runs.
+    A resumed run with a larger ``steps`` stretches the cosine, so the learning rate rises again.
+    """
+    if config.lr_schedule == "constant" or config.steps <= 0:
+        return 1.0
+    return 0.5 * (1.0 + math.cos(math.pi * min(step, config.steps) / config.steps))
+
+
+def _set_lr(optimizer, config: QatConfig, step: int) -> float:
+    factor = lr_factor(config, step)
+    for group, base in zip(optimizer.param_groups, (config.lr, config.fix_point_lr)):
+        group["lr"] = base * factor
+    return factor
+
+
+def _optimizer(model, config: QatConfig):
+    import torch
+
+    fix = {id(p) for p in model.fix_point_parameters()}
+    weights = [p for p in model.parameters() if id(p) not in fix]
+    return torch.optim.Adam(
+        [{"params": weights, "lr": config.lr}, {"params": model.fix_point_parameters(), "lr": config.fix_point_lr}]
+    )
+
+
+def train(
+    images: np.ndarray, labels, out_dir, config: QatConfig = QatConfig(), weights=None, init=None, progress: bool = True
+) -> QatResult:
+    """QAT on preprocessed ``images`` [N, H, W] with their ``labels`` (quantize/labels.Label list).
+
+    Starts from the float ``weights`` (default weights) or from the QAT checkpoint ``init`` (its
+    float weights; fix points recalibrated for ``config.bits``); resumes from OUT/checkpoint.pt when
+    it was written with the same configuration. Checkpoints every ``checkpoint_every`` steps.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from ...models.deployable import deployable
+    from ...models.weights import load_superpoint
+    from ..labels import AdaptationConfig
+
+    if len(images) == 0:
+        raise ConfigError("QAT needs at least one training image")
+    if len(labels) != len(images):
+        raise ConfigError(f"{len(images)} images but {len(labels)} labels; make the labels for these images")
+    if tuple(images.shape[1:]) != tuple(config.size):
+        raise ConfigError(
+            f"the training images are {images.shape[1]}x{images.shape[2]}, the config says "
+            f"{config.size[0]}x{config.size[1]}"
+        )
+    device = torch.device(config.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for but PyTorch sees no CUDA GPU; use --device cpu")
+    torch.manual_seed(config.seed)
+    out_dir = Path(out_dir)
+    checkpoint = out_dir / "checkpoint.pt"
+    spec = parse_bits(config.bits)
+    net, _ = load_superpoint(weights)
+    teacher = deployable(net).to(device).eval()
+    rng = np.random.default_rng(config.seed)
+    calib = images[rng.choice(len(images), size=min(config.calibration_images, len(images)), replace=False)]
+    start, history, moves = 0, [], []
+    state = {"config": asdict(config)}
+    resume = read_checkpoint(checkpoint) if checkpoint.is_file() else None
+    if resume is not None and _same_run(resume["state"].get("config", {}), state["config"]):
+        model, payload = load_qat_model(checkpoint)
+        start, history = payload["step"], payload["state"].get("history", [])
+        rng.bit_generator.state = payload["state"]["rng"]
+    else:
+        if init is not None:
+            source, _ = load_qat_model(init, spec)
+            float_form = _float_form(source, teacher)
+        else:
+            float_form = teacher
+        model = qat_from_float(float_form, spec, calib)
+        payload = None
+    model = model.to(device).train()
+    optimizer = _optimizer(model, config)
+    if payload is not None and "optimizer" in payload:
+        optimizer.load_state_dict(payload["optimizer"])
+    warp = AdaptationConfig(**config.warp)
+    t0 = time.perf_counter()
+    bar = tqdm(
+        range(start, config.steps),
+        desc=f"QAT int{spec.text}",
+        unit="step",
+        disable=not progress,
+        initial=start,
+        total=config.steps,
+    )
+    for step in bar:
+        indices = rng.choice(len(images), size=config.batch, replace=len(images) < config.batch)
+        batch = make_batch(images, labels, indices, rng, warp)
+        terms = qat_losses(model, teacher, batch, config, device)
+        optimizer.zero_grad()
+        terms["total"].backward()
+        factor = _set_lr(optimizer, config, step)
+        optimizer.step()
+        moves += model.enforce_dpu_limits()
+        row = {k: float(v.detach()) for k, v in terms.items()}
+        history.append(row)
+        bar.set_postfix({**{k: f"{v:.3f}" for k, v in row.items()}, "lr": f"{config.lr * factor:.1e}"})
+        done = step + 1
+        if done % config.checkpoint_every == 0 or done == config.steps:
+            save_checkpoint(
+                checkpoint, model, optimizer, done, {**state, "history": history, "rng": rng.bit_generator.state}
+            )
+    if start >= config.steps:
+        save_checkpoint(
+            checkpoint, model, optimizer, config.steps, {**state, "history": history, "rng": rng.bit_generator.state}
+        )
+    return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), moves)
+
+
+def _float_form(qat_model, like):
+    """A float deployable network with the float weights of ``qat_model`` (same structure as ``like``)."""
+    import copy
+
+    import torch
+
+    source = copy.deepcopy(like)
+    with torch.no_grad():
+        for name in source.convs:
+            source.convs[name].weight.copy_(qat_model.convs[name].weight)
+            source.convs[name].bias.copy_(qat_model.convs[name].bias)
+        for name in source.adds:
+            source.adds[name].weight.copy_(qat_model.affines[name].weight)
+            source.adds[name].bias.copy_(qat_model.affines[name].bias)
+    return source
+
+
+def format_result(result: QatResult) -> str:
+    first = result.losses[0] if result.losses else {}
+    last = result.losses[-1] if result.losses else {}
+    lines = [f"QAT checkpoint {result.checkpoint}: {result.steps} steps, {result.seconds:.0f} s this run"]
+    if first:
+        lines.append("loss " + ", ".join(f"{k} {first[k]:.3f} -> {last[k]:.3f}" for k in first))
+    lines.append(
+        f"{len(result.fix_points)} quantised tensors; fix points of the outputs: semi "
+        f"{result.fix_points.get('semi')}, desc {result.fix_points.get('desc')}"
+    )
+    lines += [f"DPU shift limit: {m}" for m in sorted(set(result.shift_moves))[:10]]
+    return "\n".join(lines)
