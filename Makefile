@@ -29,7 +29,9 @@ board-test: $(STAMP)
 	$(BIN)/python -m pip wheel --quiet --no-deps --no-build-isolation -w build/wheel .
 	$(PYTHON) -m venv $(BOARD_VENV)
 	$(BOARD_VENV)/bin/python -m pip install --quiet -c tests/board_env/constraints.txt \
-		"$$(ls build/wheel/superpoint_dpu-*.whl)[eval]" pytest nbclient nbformat ipykernel
+		"$$(ls build/wheel/superpoint_dpu-*.whl)[eval]" pytest hypothesis nbclient nbformat ipykernel
+	@echo "board-test: the host suite against the wheel without torch/onnx/onnxruntime/amd-quark (numpy-only tests run)"
+	cd build && $(CURDIR)/$(BOARD_VENV)/bin/pytest -q -p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests
 	$(BIN)/python tests/board_env/record.py $(BOARD_REC)
 	cd build && SUPERPOINT_DPU_BOARD_ENV=$(CURDIR)/$(BOARD_REC) SUPERPOINT_DPU_HOST_CLI=$(CURDIR)/$(BIN)/superpoint-dpu \
 		$(CURDIR)/$(BOARD_VENV)/bin/pytest -q -p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests/board_env

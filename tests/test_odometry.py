@@ -448,7 +448,7 @@ def test_monocular_odometry_on_real_tum_frames(tmp_path, torch_backend):
     assert sim3["poses"] == 4 and sim3["rpe_rotation_deg"] < 3.0 and sim3["ape_translation_m"] < 0.1
 
 
-@requires("evo")
+@requires("evo", "torch")
 def test_cli_eval_vo_rgbd_on_icl_frames(tmp_path, capsys):
     from superpoint_dpu.cli import main
 
