@@ -127,9 +127,10 @@ def deployment_verdict(model: XModel, board: str = "kv260", overlay_vitis_ai: Op
     if not model.compiled:
         verdict.problems.append(
             f"{model.path.name} is a quantised, not compiled, xmodel (its root subgraph has no USER/DPU/CPU "
-            f"children): compile it with `vai_c_xir -x {model.path.name} -a arch.json -o out -n superpoint` in the "
-            f"Vitis AI {overlay} docker, with arch.json for {spec.name} (fingerprint "
-            f"{fingerprint_hex(verdict.expected_fingerprint)})"
+            f"children): compile it with `superpoint-dpu compile --xmodel {model.path.name} --board {spec.name} "
+            f"--vai {overlay} --out compiled`, which runs vai_c_xir with {spec.name}'s arch file (fingerprint "
+            f"{fingerprint_hex(verdict.expected_fingerprint)}) in the Vitis AI {overlay} docker, or prints the "
+            "docker commands where vai_c_xir is not installed"
         )
         return verdict
     dpus = model.by_device("DPU")
@@ -182,7 +183,8 @@ def _check_fingerprints(model: XModel, spec: BoardOverlay, verdict: Verdict, dpu
             verdict.problems.append(
                 f"{which}: fingerprint {fingerprint_hex(fp)} (dpu_name {', '.join(dpu_names)}), which no known "
                 f"Vitis AI release writes for {spec.dpu_label}; the {spec.name} overlay expects "
-                f"{fingerprint_hex(expected)} and VART would abort. Compile with the arch.json of {spec.name}"
+                f"{fingerprint_hex(expected)} and VART would abort. "
+                f"Compile again with `superpoint-dpu compile --board {spec.name}`, which uses its arch file"
             )
     if model.compiler_version:
         verdict.notes.append(f"libs_info: compiled by xcompiler {model.compiler_version}")

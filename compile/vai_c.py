@@ -250,7 +250,10 @@ def check_quantised_input(xmodel: PathLike) -> XModel:
     try:
         model = read_xmodel(path)
     except XModelError as exc:
-        raise XModelError(f"cannot compile: {exc}") from None
+        raise XModelError(
+            f"cannot compile: {exc}; give the quantised *_int.xmodel that vai_q_pytorch's export_xmodel wrote "
+            "(`python quantize/vitis.py ptq` in the Vitis AI docker), copied again if it was damaged"
+        ) from None
     if model.compiled:
         devices = ", ".join(s.device or "?" for s in model.subgraphs)
         raise XModelError(

@@ -406,8 +406,7 @@ def _parse(path: Path, data: bytes):
     except Exception:  # DecodeError; some protobuf builds raise RuntimeError or ValueError instead
         raise XModelError(
             f"{path} is not a readable xmodel: its {len(data)} bytes do not parse as the protobuf "
-            "message serial_v2.Graph (the file is truncated, corrupted, or of another kind); "
-            "copy it again from vai_c_xir's output folder"
+            "message serial_v2.Graph (the file is truncated, corrupted, or of another kind)"
         ) from None
     return graph
 

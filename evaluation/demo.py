@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
+from tqdm import tqdm
 
 from ..core.artifacts import sample_path
 from ..core.io import read_image, write_image_atomic, write_json_atomic
@@ -49,7 +50,7 @@ def match_pair(sp: SuperPoint, image1, image2, h: Optional[np.ndarray]) -> Dict:
     return row
 
 
-def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
+def run_demo(pair_dir=None, out_dir="out/demo", weights=None, progress: bool = True) -> Dict:
     """Run every backend/placement of RUNS on the pair; write demo.json and matches.png to out_dir."""
     folder = Path(pair_dir) if pair_dir else sample_path("boat_gf")
     _, path1, path2, h_path = list_pairs(folder)[0]
@@ -57,7 +58,7 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
     rows: List[Dict] = []
     backends = {}
     size = (image1.shape[0] - image1.shape[0] % 8, image1.shape[1] - image1.shape[1] % 8)
-    for backend, softmax in RUNS:
+    for backend, softmax in tqdm(RUNS, desc="demo", unit="run", disable=not progress):
         if backend == "int8" and backend not in backends:
             from ..runtime.emulation import EmulationBackend
 
@@ -73,8 +74,13 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None) -> Dict:
     first = rows[0]
     f1, f2 = first["features"]
     correct = first["errors"] <= 3.0
+    title = (
+        f"{first['backend']} backend, softmax {first['softmax']}: {len(first['pairs'])} mutual-nearest-neighbour "
+        f"matches of {folder.name}"
+    )
     picture = write_image_atomic(
-        out / "matches.png", draw_matches(image1, image2, f1.keypoints, f2.keypoints, first["pairs"], correct)
+        out / "matches.png",
+        draw_matches(image1, image2, f1.keypoints, f2.keypoints, first["pairs"], correct, title),
     )
     weights_info = getattr(backends["torch"], "weights", None)
     summary = {
@@ -93,7 +99,7 @@ def format_demo(summary: Dict) -> str:
     stages = ("preprocess", "backend", "softmax", "nms", "descriptors", "total")
     head = (
         f"{'backend':<7} {'softmax':<10} {'keypoints':>11} {'matches':>7} {'prec@1px':>8} {'prec@3px':>8}  "
-        + " ".join(f"{s[:6]:>7}" for s in stages)
+        + " ".join(f"{s:>11}" for s in stages)
         + "   (ms per image)"
     )
     lines = [f"pair: {summary['pair']}", head]
@@ -102,7 +108,7 @@ def format_demo(summary: Dict) -> str:
         p1, p3 = r.get("precision@1px", float("nan")), r.get("precision@3px", float("nan"))
         lines.append(
             f"{r['backend']:<7} {r['softmax']:<10} {kp:>11} {r['matches']:>7} {p1:>8.3f} {p3:>8.3f}  "
-            + " ".join(f"{r['timings_ms'][s]:>7.2f}" for s in stages)
+            + " ".join(f"{r['timings_ms'][s]:>11.2f}" for s in stages)
         )
     lines.append(f"matches drawn in {summary['picture']} (green: within 3 px of the ground truth, red: not)")
     return "\n".join(lines)

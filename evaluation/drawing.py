@@ -21,8 +21,11 @@ def draw_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
     return canvas
 
 
-def draw_matches(image1, image2, kp1, kp2, pairs, correct: Optional[np.ndarray] = None) -> np.ndarray:
-    """Both images side by side with match lines: green correct, red wrong (blue if unknown)."""
+def draw_matches(
+    image1, image2, kp1, kp2, pairs, correct: Optional[np.ndarray] = None, title: Optional[str] = None
+) -> np.ndarray:
+    """Both images side by side with match lines: green correct, red wrong (blue if unknown); ``title`` and the
+    colour legend are written in a band above the images."""
     a, b = _bgr(image1), _bgr(image2)
     height = max(a.shape[0], b.shape[0])
     canvas = np.zeros((height, a.shape[1] + b.shape[1], 3), np.uint8)
@@ -36,4 +39,14 @@ def draw_matches(image1, image2, kp1, kp2, pairs, correct: Optional[np.ndarray] 
         cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
         cv2.circle(canvas, p, 2, colour, -1, cv2.LINE_AA)
         cv2.circle(canvas, q, 2, colour, -1, cv2.LINE_AA)
-    return canvas
+    if title is None:
+        return canvas
+    band = np.full((48, canvas.shape[1], 3), 255, np.uint8)
+    cv2.putText(band, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    legend = [("within 3 px of the ground truth", (0, 200, 0)), ("not", (0, 0, 255))] if correct is not None else []
+    x = 8
+    for text, colour in legend:
+        cv2.line(band, (x, 38), (x + 24, 38), colour, 2, cv2.LINE_AA)
+        cv2.putText(band, text, (x + 30, 42), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 40 + 9 * len(text)
+    return np.concatenate([band, canvas])

@@ -254,12 +254,16 @@ def format_report(report: FidelityReport) -> str:
         f"{100 * report.cells_evaluated:.1f} % of the INT8 cells",
     ]
     if report.pairs:
-        lines.append(f"{'configuration':<16} {'matches':>8} {'prec@1px':>9} {'prec@3px':>9} {'H@3px':>7}")
+        lines.append(f"{'configuration':<16} {'matches':>8} {'all-prec@1':>10} {'all-prec@3':>10} {'H@3px':>7}")
         for config, m in report.pairs.items():
             lines.append(
-                f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>9.3f} {m['precision@3px']:>9.3f} "
+                f"{config:<16} {m['matches']:>8.1f} {m['precision@1px']:>10.3f} {m['precision@3px']:>10.3f} "
                 f"{m['homography@3px']:>7.3f}"
             )
+        lines.append(
+            "all-prec@t: fraction of all mutual-nearest-neighbour matches (between every detected point, up to "
+            "--max-keypoints) within t px of the ground truth, mean over pairs; not eval hpatches's shared-prec"
+        )
     if report.paired:
         lines.append("INT8 against FP32 on the same pairs (paired bootstrap over sequences, evaluation/paired.py):")
         lines += ["  " + line for line in format_differences([PairedDifference(**d) for d in report.paired])]

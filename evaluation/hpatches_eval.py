@@ -217,7 +217,7 @@ def _mean_line(label: str, m: Dict[str, float]) -> str:
     hom = " ".join(f"{m[f'homography@{e:g}px']:>6.3f}" for e in CORRECTNESS_THRESHOLDS)
     return (
         f"{label:<18} {m['pairs']:>5} {m['keypoints']:>7.1f} {m['repeatability']:>6.3f} "
-        f"{m['localisation_error']:>6.3f} {hom} {m['matching_precision']:>6.3f} {m['matches']:>7.1f} "
+        f"{m['localisation_error']:>6.3f} {hom} {m['matching_precision']:>11.3f} {m['matches']:>7.1f} "
         f"{m['MMA@1px']:>6.3f} {m['MMA@3px']:>6.3f}"
     )
 
@@ -250,15 +250,16 @@ def format_report(report: HpatchesReport, per_pair: bool = True) -> str:
     head = (
         f"{'mean':<18} {'pairs':>5} {'kp':>7} {'rep':>6} {'loc':>6} "
         + " ".join(f"{'H@' + format(e, 'g'):>6}" for e in CORRECTNESS_THRESHOLDS)
-        + f" {'prec':>6} {'matches':>7} {'MMA@1':>6} {'MMA@3':>6}"
+        + f" {'shared-prec':>11} {'matches':>7} {'MMA@1':>6} {'MMA@3':>6}"
     )
     lines.append(head)
     lines.extend(_mean_line(c, m) for c, m in report.means.items())
     for subset, means in report.subsets.items():
         lines.extend(_mean_line(f"{c} ({subset[0]})", m) for c, m in means.items())
     lines.append(
-        "rep: repeatability; loc: localisation error [px]; H@e: homography correctness; prec: pooled "
-        "matching precision at eps; MMA@t: mean over pairs of the fraction of matches within t px"
+        "rep: repeatability; loc: localisation error [px]; H@e: homography correctness; shared-prec: pooled "
+        "matching precision at eps of the matches between the shared points (the top-k seen in both images; "
+        "not fidelity's all-prec over every point); MMA@t: mean over pairs of the fraction of matches within t px"
     )
     lines.append(
         "paper Table I (HPatches, 640x480, MagicLeap weights; other weights and pairs than here): "

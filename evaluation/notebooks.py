@@ -10,6 +10,8 @@ from typing import Dict, Optional, Tuple
 from ..core.artifacts import sample_path
 
 QUICK_ENV = "SUPERPOINT_DPU_NOTEBOOK_QUICK"
+ALL_SIZES_ENV = "SUPERPOINT_DPU_ALL_SIZES"  # notebook 02 off the board: all six paper sizes, not the small ones
+OFF_BOARD_MAX_PIXELS = 240 * 320  # off the board the emulation runs on the CPU: sizes up to this many pixels
 SEQUENCE_ENV = "SUPERPOINT_DPU_SEQUENCE"  # a TUM-format sequence folder for notebook 03
 FRAMES_ENV = "SUPERPOINT_DPU_FRAMES"  # a folder of frames for notebook 02
 
@@ -42,10 +44,11 @@ def settings() -> NotebookSettings:
     )
 
 
-def bench_plan(choice, config: NotebookSettings) -> Dict[str, object]:
+def bench_plan(choice, config: NotebookSettings) -> Tuple[Dict[str, object], str]:
     """Arguments of evaluation.softmax_bench.run_softmax_bench for notebook 02: on the board the compiled xmodel
-    at its own size (one xmodel is one size); elsewhere the INT8 emulation re-targeted to the paper's six sizes
-    (two small ones, one round, in quick mode)."""
+    at its own size (one xmodel is one size); elsewhere the INT8 emulation re-targeted to the paper's sizes up to
+    240x320 (four of the six; all six with $SUPERPOINT_DPU_ALL_SIZES=1, which at 480x640 and 376x1241 takes the
+    emulation's seconds per frame; two small ones, one round, in quick mode). ``plan["note"]`` says which."""
     from .softmax_bench import PAPER_SIZES
 
     model = getattr(choice.backend, "model_path", None)
@@ -53,9 +56,17 @@ def bench_plan(choice, config: NotebookSettings) -> Dict[str, object]:
         sizes = [tuple(choice.fixed_size)]
     elif config.quick:
         sizes = [(60, 80), (120, 160)]
-    else:
+    elif os.environ.get(ALL_SIZES_ENV, "") not in ("", "0"):
         sizes = [(h, w) for h, w, _ in PAPER_SIZES]
+    else:
+        sizes = [(h, w) for h, w, _ in PAPER_SIZES if h * w <= OFF_BOARD_MAX_PIXELS]
+    skipped = [f"{h}x{w}" for h, w, _ in PAPER_SIZES if (h, w) not in sizes]
+    note = f"sizes {', '.join(f'{h}x{w}' for h, w in sizes)}" + (
+        f"; not run here: {', '.join(skipped)} (set ${ALL_SIZES_ENV}=1 for them)"
+        if skipped and choice.kind != "dpu"
+        else ""
+    )
     plan = {"frame_folders": [config.frames], "backend": choice.kind, "model": model, "sizes": sizes}
     if config.quick:
         plan.update(rounds=1, min_pass_s=0.1, min_frames=2, max_frames=4)
-    return plan
+    return plan, note

@@ -166,9 +166,47 @@ class _AllowListPickle:
         return _AllowListUnpickler(handle, **kwargs).load()
 
 
+_MAGIC = (
+    (b"\x89PNG", "a PNG image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"GIF8", "a GIF image"),
+    (b"BM", "a BMP image"),
+    (b"P5", "a PGM image"),
+    (b"P6", "a PPM image"),
+    (b"II*\x00", "a TIFF image"),
+    (b"MM\x00*", "a TIFF image"),
+)
+
+
+def file_kind(path: Path) -> Optional[str]:
+    """What a file that is not PyTorch weights looks like ("a PNG image", "an ONNX model", ...); None when it
+    could be weights (a zip archive, as torch.save writes, or a pickle)."""
+    with open(str(path), "rb") as handle:
+        head = handle.read(512)
+    if head[:4] == b"PK\x03\x04" or head[:1] == b"\x80":
+        return None
+    for magic, kind in _MAGIC:
+        if head.startswith(magic):
+            return kind
+    if path.suffix.lower() == ".onnx":
+        return "an ONNX model (give it to --model, with --backend onnx or int8)"
+    if path.suffix.lower() == ".xmodel":
+        return "a Vitis AI xmodel (give it to --model, with --backend dpu)"
+    if not head:
+        return "an empty file"
+    try:
+        head.decode("utf-8")
+        return "a text file"
+    except UnicodeDecodeError:
+        return "neither a zip archive (torch.save) nor a pickle"
+
+
 def _torch_load(path: Path, native_weights_only: Optional[bool] = None):
     import torch
 
+    kind = file_kind(path)
+    if kind is not None:
+        raise WeightsError("{} is not a PyTorch weights file: it is {}; {}".format(path, kind, FORMATS_HELP))
     kwargs = {"map_location": "cpu"}
     if native_weights_only is None:
         native_weights_only = "weights_only" in inspect.signature(torch.load).parameters
@@ -179,10 +217,11 @@ def _torch_load(path: Path, native_weights_only: Optional[bool] = None):
     try:
         return torch.load(str(path), **kwargs)
     except Exception as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "weights_only" in reason or "Unsupported global" in reason or "not allowed" in reason:
+            reason = "it holds Python objects besides tensors, and only plain tensors are loaded (for safety)"
         raise WeightsError(
-            "{} is not a loadable PyTorch weights file ({}: {}); {}".format(
-                path, type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "", FORMATS_HELP
-            )
+            "{} is not a loadable PyTorch weights file ({}); {}".format(path, reason, FORMATS_HELP)
         ) from exc
 
 

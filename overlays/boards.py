@@ -145,12 +145,12 @@ def detect_board() -> BoardOverlay:
         except ConfigError:
             raise ConfigError(
                 f"${PYNQ_BOARD_ENV} is {pynq_board!r}, which is not a supported board "
-                f"({', '.join(BOARDS)}); pass board=... or set ${BOARD_ENV}"
+                f"({', '.join(BOARDS)}); set ${BOARD_ENV} to the board's name (Python: board=...)"
             ) from None
     seen = f"{DEVICE_TREE_MODEL} reads {model.strip(chr(0) + ' ')!r}" if model else f"{DEVICE_TREE_MODEL} is absent"
     raise ConfigError(
-        f"cannot tell which board this is: {seen} and ${PYNQ_BOARD_ENV} is not set; pass board=... "
-        f"or set ${BOARD_ENV} to one of {', '.join(BOARDS)}"
+        f"cannot tell which board this is: {seen} and ${PYNQ_BOARD_ENV} is not set; set ${BOARD_ENV} to one of "
+        f"{', '.join(BOARDS)} (Python: board=...)"
     )
 
 

@@ -277,7 +277,7 @@ def _export_qonnx(model, path: Path, height: int, width: int) -> None:
 
     from ..core.errors import require
 
-    require("onnxoptimizer", "host")
+    require("onnxoptimizer", "qat")
     from brevitas.export import export_qonnx
 
     model = model.cpu().eval()

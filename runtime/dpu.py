@@ -26,7 +26,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from ..core.contract import DESC_CHANNELS, SEMI_CHANNELS
-from ..core.errors import BackendError, XModelError, require
+from ..core.errors import BackendError, ConfigError, XModelError, require
 from ..core.fixed_point import SOFTMAX_FIX_POINT, ModelSoftmax
 from ..core.pathlike import PathLike
 from ..core.tensors import TensorInfo
@@ -103,7 +103,7 @@ def check_deployable(path: PathLike, board: Optional[str] = None, vitis_ai: Opti
     listing every problem and its fix. Called before the file is handed to VART."""
     from ..compile.inspect_xmodel import deployment_verdict
     from ..compile.xmodel import read_xmodel
-    from ..overlays.boards import detect_board, get_board
+    from ..overlays.boards import BOARDS, detect_board, get_board
 
     path = Path(path)
     if path.suffix != ".xmodel":
@@ -111,8 +111,18 @@ def check_deployable(path: PathLike, board: Optional[str] = None, vitis_ai: Opti
             f"{path} does not end in .xmodel: pynq_dpu's load_model takes only compiled .xmodel "
             "files (compile the *_int.xmodel with `superpoint-dpu compile`)"
         )
-    spec = get_board(board) if board else detect_board()
-    xmodel = read_xmodel(path)
+    try:
+        xmodel = read_xmodel(path)  # a random or truncated file is refused first, on any machine
+    except XModelError as exc:
+        raise XModelError(f"{exc}; copy the compiled xmodel again from vai_c_xir's output folder") from None
+    try:
+        spec = get_board(board) if board else detect_board()
+    except ConfigError as exc:
+        raise ConfigError(
+            f"the dpu backend runs only on a board with a DPU (one of {', '.join(BOARDS)}), through pynq_dpu, and "
+            f"this machine is not one that can be told apart: {exc}. On a PC, run the same model in the DPU "
+            "emulation: --backend int8 with the INT8 QDQ model (`superpoint-dpu quantize`)"
+        ) from None
     verdict = deployment_verdict(xmodel, spec.name, vitis_ai)
     if not verdict.ok:
         problems = "\n".join(f"  - {p}" for p in verdict.problems)

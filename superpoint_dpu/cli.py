@@ -1,10 +1,23 @@
 """The ``superpoint-dpu`` command."""
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import List, Optional
 
+from . import __version__
+from .cli_args import (
+    DefaultsHelpFormatter,
+    image_file,
+    input_file,
+    input_folder,
+    int_at_least,
+    json_file,
+    onnx_file,
+    probability,
+    side,
+)
 from .core.contract import (
     BACKEND_HELP,
     BACKENDS,
@@ -17,8 +30,19 @@ from .core.contract import (
     PLACEMENTS,
 )
 from .core.errors import SuperPointDpuError
+from .overlays.boards import BOARDS
+
+BOARD_LIST = ", ".join(BOARDS)
 
 PER_FRAME_PLACEMENTS = PLACEMENTS + tuple(PLACEMENT_ALIASES)  # "auto" decides per stream, not per image
+
+
+def _weights_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--weights",
+        type=input_file,
+        help="SuperPoint weights file (.pth/.pt; default: $SUPERPOINT_DPU_WEIGHTS, else the built-in open weights)",
+    )
 
 
 def _detector_options(parser: argparse.ArgumentParser) -> None:
@@ -30,11 +54,11 @@ def _detector_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--model",
-        type=Path,
-        help="ONNX model for --backend onnx (default: export the weights), "
-        "INT8 QDQ model for --backend int8, .xmodel for --backend dpu",
+        type=input_file,
+        help="ONNX model for --backend onnx (default: export the weights), INT8 QDQ model for --backend int8 "
+        "(default: the cached default-recipe model), .xmodel for --backend dpu",
     )
-    parser.add_argument("--weights", type=Path, help="weights file (default: $SUPERPOINT_DPU_WEIGHTS or the built-in)")
+    _weights_option(parser)
     parser.add_argument(
         "--softmax",
         choices=PLACEMENT_CHOICES,
@@ -44,20 +68,36 @@ def _detector_options(parser: argparse.ArgumentParser) -> None:
         + "; dpu: the old name of ps-int8",
     )
     parser.add_argument(
-        "--threshold", type=float, default=DEFAULT_THRESHOLD, help=f"detection threshold (default {DEFAULT_THRESHOLD})"
+        "--threshold",
+        type=probability,
+        default=DEFAULT_THRESHOLD,
+        help=f"detection threshold (default {DEFAULT_THRESHOLD})",
     )
     parser.add_argument(
         "--nms-radius",
-        type=int,
+        type=int_at_least(0),
         default=DEFAULT_NMS_RADIUS,
         help=f"NMS radius in pixels (default {DEFAULT_NMS_RADIUS})",
     )
     parser.add_argument(
         "--max-keypoints",
-        type=int,
+        type=int_at_least(0),
         default=DEFAULT_MAX_KEYPOINTS,
         help=f"keep the N best points; 0 = all (default {DEFAULT_MAX_KEYPOINTS})",
     )
+
+
+def _default_int8_model(args, image) -> None:
+    """--backend int8 without --model: the cached default-recipe model at the image's size, as demo and eval do."""
+    if args.backend != "int8" or args.model is not None:
+        return
+    from .core.contract import CELL
+    from .core.io import read_image
+    from .quantize.ptq import cached_int8_model
+
+    height, width = (d - d % CELL for d in read_image(image).shape[:2])
+    args.model = cached_int8_model(args.weights, height, width)
+    print(f"INT8 model: {args.model} (the default recipe, quantised once on the bundled TUM frames, cached)")
 
 
 def _pipeline(args, descriptors: bool = True, softmax: Optional[str] = None):
@@ -114,10 +154,11 @@ def cmd_detect(args) -> int:
     from .core.io import read_image, write_image_atomic, write_json_atomic
     from .evaluation.drawing import draw_keypoints
 
+    images = [read_image(name) for name in args.images]  # every input is checked before any work
+    _default_int8_model(args, args.images[0])
     sp = _pipeline(args, descriptors=args.descriptors)
     results = []
-    for k, name in enumerate(args.images):
-        image = read_image(name)
+    for k, (name, image) in enumerate(zip(args.images, images)):
         feats = sp.detect(image)
         entry = {
             "image": str(name),
@@ -152,9 +193,10 @@ def cmd_match(args) -> int:
     from .evaluation.drawing import draw_matches
     from .evaluation.homography import read_homography
 
-    sp = _pipeline(args)
     image1, image2 = read_image(args.image1), read_image(args.image2)
     h = read_homography(args.homography) if args.homography else None
+    _default_int8_model(args, args.image1)
+    sp = _pipeline(args)
     row = match_pair(sp, image1, image2, h)
     f1, f2 = row["features"]
     line = f"{len(f1)} / {len(f2)} keypoints, {row['matches']} mutual-nearest-neighbour matches"
@@ -198,8 +240,9 @@ def cmd_bench_postprocess(args) -> int:
     outputs, fix_points = network_outputs(image, args.height, args.width, args.weights, args.model)
     result = run_bench(outputs, str(image), repeats=args.repeats, rounds=args.rounds, fix_points=fix_points)
     print(format_table(result))
-    write_json_atomic(args.json, result.to_dict())
-    print(f"wrote {args.json}")
+    if args.json:
+        write_json_atomic(args.json, result.to_dict())
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -545,8 +588,8 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-images", type=int, help="use at most N images (sampled, seeded)")
     parser.add_argument("--homographies", type=int, default=25, help="homographies per image for the labels")
     parser.add_argument("--weights", type=Path, help="float weights (default: the built-in)")
-    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the image sample, the warps and the batches")
     parser.add_argument(
         "--label-seed",
         type=int,
@@ -559,40 +602,48 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation"
     )
+    parser.add_argument("--version", action="version", version=f"superpoint-dpu {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("weights", help="fetch/resolve the weights; print path, layout and hash")
-    p.add_argument("--weights", type=Path)
+    _weights_option(p)
     p.set_defaults(func=cmd_weights)
 
     p = sub.add_parser("export", help="export the raw-head network to ONNX at a fixed size")
-    p.add_argument("--height", type=int, required=True)
-    p.add_argument("--width", type=int, required=True)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--weights", type=Path)
+    p.add_argument("--height", type=side, required=True, help="input height in pixels, a multiple of 8")
+    p.add_argument("--width", type=side, required=True, help="input width in pixels, a multiple of 8")
+    p.add_argument("--out", type=onnx_file, required=True, help="the ONNX file to write")
+    _weights_option(p)
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("detect", help="detect keypoints (and descriptors) in images")
-    p.add_argument("images", nargs="+")
+    p.add_argument("images", nargs="+", type=input_file, help="image files (all are checked before any runs)")
     _detector_options(p)
     p.add_argument("--descriptors", action="store_true", help="also write the descriptors to the JSON")
-    p.add_argument("--json", type=Path)
-    p.add_argument("--plot", type=Path)
+    p.add_argument("--json", type=json_file, help="write the keypoints (and descriptors) of every image as JSON")
+    p.add_argument(
+        "--plot", type=image_file, help="draw the keypoints into this image (with several images: NAME-k-IMAGE.ext)"
+    )
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("match", help="match two images (precision with a ground-truth homography)")
-    p.add_argument("image1")
-    p.add_argument("image2")
+    p.add_argument("image1", type=input_file, help="the first image")
+    p.add_argument("image2", type=input_file, help="the second image")
     _detector_options(p)
-    p.add_argument("--homography", type=Path, help="3x3 text file H with x2 ~ H x1 (HPatches H_1_k)")
-    p.add_argument("--json", type=Path)
-    p.add_argument("--plot", type=Path)
+    p.add_argument("--homography", type=input_file, help="3x3 text file H with x2 ~ H x1 (HPatches H_1_k)")
+    p.add_argument("--json", type=json_file, help="write the points, matches and precision as JSON")
+    p.add_argument("--plot", type=image_file, help="draw the matches into this image")
     p.set_defaults(func=cmd_match)
 
-    p = sub.add_parser("demo", help="the whole FP32 pipeline on the bundled image pair")
-    p.add_argument("--pair", type=Path, help="a folder with 1.*, 2.* and H_1_2 (default: the bundled boat pair)")
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--weights", type=Path)
+    p = sub.add_parser(
+        "demo",
+        help="the pipeline on the bundled image pair: FP32 (torch, onnx) and the INT8 emulation with every placement",
+    )
+    p.add_argument(
+        "--pair", type=input_folder, help="a folder with 1.*, 2.* and H_1_2 (default: the bundled boat pair)"
+    )
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for demo.json and matches.png")
+    _weights_option(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("quantize", help="INT8 post-training quantisation with amd-quark (XINT8, the DPU's scheme)")
@@ -603,11 +654,13 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="calibration image folder(s), searched recursively (not the evaluation pairs)",
     )
-    p.add_argument("--height", type=int, required=True)
-    p.add_argument("--width", type=int, required=True)
-    p.add_argument("--out", type=Path, required=True, help="the INT8 QDQ model to write (…_int8.onnx)")
-    p.add_argument("--fp32", type=Path, help="quantise this FP32 ONNX as it is (default: export the deployable form)")
-    p.add_argument("--weights", type=Path)
+    p.add_argument("--height", type=side, required=True, help="input height in pixels, a multiple of 8")
+    p.add_argument("--width", type=side, required=True, help="input width in pixels, a multiple of 8")
+    p.add_argument("--out", type=onnx_file, required=True, help="the INT8 QDQ model to write (…_int8.onnx)")
+    p.add_argument(
+        "--fp32", type=input_file, help="quantise this FP32 ONNX as it is (default: export the deployable form)"
+    )
+    _weights_option(p)
     p.add_argument(
         "--method", choices=("minmse", "nonoverflow"), default="minmse", help="activation calibration (default minmse)"
     )
@@ -619,7 +672,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--iterations", type=int, default=500, help="AdaRound/AdaQuant iterations per layer")
     p.add_argument("--num-images", type=int, help="use at most N calibration images (sampled, seeded)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the calibration image sample")
     p.add_argument("--no-equalization", action="store_true", help="skip the three-way equalisation")
     p.add_argument(
         "--border-ring",
@@ -637,11 +690,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_quantize)
 
     p = sub.add_parser("fidelity", help="how far the INT8 model is from FP32 (tensors, keypoints, matching, layers)")
-    p.add_argument("--fp32", type=Path, required=True)
-    p.add_argument("--int8", type=Path, required=True)
-    p.add_argument("--images", type=Path, help="a folder of images")
-    p.add_argument("--pairs", type=Path, help="homography pairs in the HPatches layout")
-    p.add_argument("--max-keypoints", type=int, default=DEFAULT_MAX_KEYPOINTS)
+    p.add_argument("--fp32", type=input_file, required=True, help="the FP32 ONNX model (quantize writes …_fp32.onnx)")
+    p.add_argument("--int8", type=input_file, required=True, help="the INT8 QDQ model (…_int8.onnx)")
+    p.add_argument("--images", type=input_folder, help="a folder of images")
+    p.add_argument("--pairs", type=input_folder, help="homography pairs in the HPatches layout")
+    p.add_argument("--max-keypoints", type=int_at_least(1), default=DEFAULT_MAX_KEYPOINTS, help="points per image")
     p.add_argument(
         "--rounding",
         choices=("dpu", "onnxruntime"),
@@ -671,7 +724,7 @@ def build_parser() -> argparse.ArgumentParser:
         "weights, activations, semi), why each lost point is lost, and per tensor on "
         "--sensitivity-images images",
     )
-    p.add_argument("--json", type=Path)
+    p.add_argument("--json", type=json_file, help="write the whole report as JSON")
     p.set_defaults(func=cmd_fidelity)
 
     p = sub.add_parser("labels", help="homographic-adaptation pseudo labels of training images (float model)")
@@ -685,9 +738,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", type=Path, help="start from this QAT checkpoint (e.g. INT4 for INT3 and 4-2-4)")
     p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, labels/, export/")
     p.add_argument("--labels", type=Path, help="label folder (default OUT/labels, made if missing)")
-    p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--batch", type=int, default=2, help="image pairs per step (default 2)")
-    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--steps", type=int_at_least(0), default=200, help="optimiser steps")
+    p.add_argument("--batch", type=int_at_least(1), default=2, help="image pairs per step (default 2)")
+    p.add_argument("--lr", type=float, default=1e-4, help="learning rate of the weights (Adam)")
     p.add_argument(
         "--lr-schedule",
         choices=("constant", "cosine"),
@@ -700,11 +753,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_qat)
 
-    p = sub.add_parser("inspect", help="summary of an xmodel and, for a board, the SuperPoint deployment verdict")
-    p.add_argument("model", type=Path)
-    p.add_argument("--board", default="kv260", help="kv260 (default), kr260, zcu102, zcu104")
+    p = sub.add_parser(
+        "inspect",
+        help="summary of an xmodel and, for a board, the SuperPoint deployment verdict",
+        epilog="exit status: 0 when the model is deployable as SuperPoint on the board checked (kv260 unless "
+        "--board), 1 when it is NOT DEPLOYABLE there (the summary says why), 2 when the file cannot be read",
+    )
+    p.add_argument("model", type=input_file, help="a .xmodel file")
+    p.add_argument("--board", default="kv260", help=f"one of {BOARD_LIST} (default kv260)")
     p.add_argument("--vai", help="the Vitis AI version of the board's overlay (default: 2.5)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the summary and verdict as JSON instead")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("pairs", help="homography pairs from photographs (HPatches layout)")
@@ -770,7 +828,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compile", help="compile a quantised *_int.xmodel with vai_c_xir for a board, then check it")
     p.add_argument("--xmodel", type=Path, required=True, help="the quantised, not yet compiled *_int.xmodel")
-    p.add_argument("--board", default="kv260", help="kv260 (default), kr260, zcu102, zcu104")
+    p.add_argument("--board", default="kv260", help=f"one of {BOARD_LIST} (default kv260)")
     p.add_argument("--vai", default="2.5", help="Vitis AI version of the compiler and overlay (default 2.5)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--name", default="superpoint", help="network name (the output is NAME.xmodel)")
@@ -795,7 +853,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "--max-keypoints",
-        type=int,
+        type=int_at_least(0),
         default=0,
         help="points kept per image before the shared-points filter; 0 = all (default)",
     )
@@ -824,7 +882,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("sift", "orb"),
         help="an OpenCV detector instead of SuperPoint, through the same pairs, matching and metrics (an anchor row)",
     )
-    e.add_argument("--json", type=Path)
+    e.add_argument("--json", type=json_file, help="write the report (every pair and the means) as JSON")
     e.set_defaults(func=cmd_eval_hpatches)
     e = ev.add_parser(
         "compare",
@@ -841,7 +899,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--metrics", nargs="+", help="metrics to compare (default prec@3 H@3 matches, and those of --bar)")
     e.add_argument("--bar", help="largest losses allowed, e.g. prec@3=0.02,H@3=0.03")
     e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
-    e.add_argument("--json", type=Path, help="write the differences as JSON")
+    e.add_argument("--json", type=json_file, help="write the differences as JSON")
     e.set_defaults(func=cmd_eval_compare)
 
     e = ev.add_parser(
@@ -849,7 +907,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the markdown tables of docs/HELD_OUT.md from a folder of <set>_<name>.json "
         "reports (evaluation/held_out.sh writes one)",
     )
-    e.add_argument("folder", type=Path)
+    e.add_argument("folder", type=input_folder, help="the folder of <set>_<name>.json reports")
     e.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03 (a verdict column)")
     e.set_defaults(func=cmd_eval_tables)
 
@@ -895,14 +953,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)
     b = bench.add_parser("postprocess", help="our post-processing against the original demo's, same run")
-    b.add_argument("--height", type=int, default=480)
-    b.add_argument("--width", type=int, default=640)
-    b.add_argument("--image", type=Path, help="a real image (default: a bundled TUM frame)")
-    b.add_argument("--weights", type=Path)
-    b.add_argument("--model", type=Path, help="an INT8 QDQ model: bench on its int8 heads (DPU emulation)")
+    b.add_argument("--height", type=side, default=480, help="image height, a multiple of 8")
+    b.add_argument("--width", type=side, default=640, help="image width, a multiple of 8")
+    b.add_argument("--image", type=input_file, help="a real image (default: a bundled TUM frame)")
+    _weights_option(b)
+    b.add_argument("--model", type=input_file, help="an INT8 QDQ model: bench on its int8 heads (DPU emulation)")
     b.add_argument("--repeats", type=int, default=10, help="timed runs per round (default 10)")
     b.add_argument("--rounds", type=int, default=5, help="alternating rounds (default 5)")
-    b.add_argument("--json", type=Path, default=Path("out/bench_postprocess.json"))
+    b.add_argument("--json", type=json_file, help="also write the timings as JSON")
     b.set_defaults(func=cmd_bench_postprocess)
     b = bench.add_parser(
         "softmax",
@@ -929,14 +987,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="int8: the QDQ model, re-targeted to each size (default: the "
         "cached 480x640 one); others: a path that may hold {height}, {width}",
     )
-    b.add_argument("--weights", type=Path)
+    _weights_option(b)
     b.add_argument(
         "--sizes",
         type=_size,
         nargs="+",
         help="HxW input sizes (default: the paper's six; cropped to multiples of 8 as run)",
     )
-    b.add_argument("--placements", nargs="+", choices=PER_FRAME_PLACEMENTS, default=list(PLACEMENTS))
+    b.add_argument(
+        "--placements", nargs="+", choices=PER_FRAME_PLACEMENTS, default=list(PLACEMENTS), help="placements to run"
+    )
     b.add_argument("--rounds", type=int, default=5, help="alternating serial/streamed rounds (default 5)")
     b.add_argument("--warmup", type=int, default=1, help="untimed frames per placement first (default 1)")
     b.add_argument("--threads", type=int, help="backend intra-op threads (default: all cores but one)")
@@ -947,16 +1007,32 @@ def build_parser() -> argparse.ArgumentParser:
         "frame time at each size) or milliseconds; shows streaming at the board's ratio "
         "of stage times",
     )
-    b.add_argument("--json", type=Path, default=Path("out/bench_softmax.json"), help="also writes the .md table")
-    b.add_argument("--plot", type=Path)
+    b.add_argument(
+        "--json", type=json_file, default=Path("out/bench_softmax.json"), help="the report; also writes the .md table"
+    )
+    b.add_argument("--plot", type=image_file, help="plot the stage times and FPS into this image")
     b.set_defaults(func=cmd_bench_softmax)
+    _use_formatter(parser)
     return parser
+
+
+def _use_formatter(parser: argparse.ArgumentParser) -> None:
+    """Every (sub)command's help shows each option's default (cli_args.DefaultsHelpFormatter)."""
+    parser.formatter_class = DefaultsHelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _use_formatter(child)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except BrokenPipeError:  # the reader closed the pipe (`... | head`): stop quietly, as command-line tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a tool killed by the signal reports
     except SuperPointDpuError as exc:
         print(f"superpoint-dpu: error: {exc}", file=sys.stderr)
         return 2

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import cv2
 import pytest
 from conftest import BOAT, TUM, requires
 
@@ -78,11 +79,17 @@ def test_match_with_homography(tmp_path, capsys):
 @requires("torch")
 def test_demo_prints_table_and_writes_png(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
-    assert "prec@3px" in out and "onnx    ps-sparse" in out
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "prec@3px" in out and "onnx    ps-sparse" in out and "int8    ps-int8" in out
+    head = next(line for line in out.splitlines() if line.startswith("backend"))
+    assert all(f" {stage}" in head for stage in ("preprocess", "backend", "softmax", "nms", "descriptors", "total"))
+    assert "demo:" in captured.err  # the progress display
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert all(r["precision@3px"] >= 0.7 for r in summary["runs"])
-    assert (tmp_path / "matches.png").stat().st_size > 10000
+    picture = cv2.imread(str(tmp_path / "matches.png"))
+    assert picture.shape[0] == 680 + 48  # the boat pair's height and the band with the title and the legend
+    assert (picture[:48] < 128).any() and (picture[:48, :, 1] > picture[:48, :, 2] + 80).any()  # text, green key
 
 
 @requires("torch")
@@ -116,15 +123,15 @@ def test_bench_postprocess_runs_and_reports_ratios(tmp_path, capsys):
     [
         (["detect", "/nonexistent.png"], "does not exist"),
         (["detect", str(TUM[0]), "--weights", "/nonexistent.pth"], "does not exist"),
-        (["match", str(TUM[0]), str(TUM[1]), "--homography", "/nonexistent"], "cannot read a homography"),
+        (["match", str(TUM[0]), str(TUM[1]), "--homography", "/nonexistent"], "does not exist"),
         (["detect", str(TUM[0]), "--threshold", "2"], "threshold"),
     ],
 )
-@requires("torch")
 def test_user_errors_exit_2_with_a_message(capsys, argv, message):
-    assert main(argv) == 2
+    with pytest.raises(SystemExit) as exc:  # checked by argparse, before any work
+        main(argv)
     err = capsys.readouterr().err
-    assert err.startswith("superpoint-dpu: error:") and message in err and "Traceback" not in err
+    assert exc.value.code == 2 and "error:" in err and message in err and "Traceback" not in err
 
 
 def test_console_script_is_installed():

@@ -21,7 +21,7 @@ def _build_quantizers():
 
     from ...core.errors import require
 
-    require("brevitas", "host")
+    require("brevitas", "qat")
     from brevitas.nn import QuantConv2d, QuantIdentity, QuantReLU
     from brevitas.quant.fixed_point import (
         Int8ActPerTensorFixedPoint,
