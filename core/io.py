@@ -3,6 +3,7 @@
 Imports only the standard library and numpy at import (OpenCV inside the image functions), so the Vitis AI docker
 and the overlay code can use ``PathLike`` and the atomic writers."""
 
+import contextlib
 import json
 import os
 import tempfile
@@ -14,6 +15,26 @@ from .errors import ImageError
 from .pathlike import PathLike
 
 
+@contextlib.contextmanager
+def _opencv_quiet(cv2):
+    """OpenCV's own log silenced for the duration (its logging API moved between releases)."""
+    log = getattr(getattr(cv2, "utils", None), "logging", None)
+    get, put = (
+        (log.getLogLevel, log.setLogLevel)
+        if log
+        else (getattr(cv2, "getLogLevel", None), getattr(cv2, "setLogLevel", None))
+    )
+    if get is None or put is None:
+        yield
+        return
+    level = get()
+    put(0)  # LOG_LEVEL_SILENT
+    try:
+        yield
+    finally:
+        put(level)
+
+
 def read_image(path: PathLike) -> np.ndarray:
     """The image at ``path`` as stored (grey, colour BGR/BGRA, 8 or 16 bit); ImageError if unreadable."""
     path = Path(path)
@@ -22,7 +43,10 @@ def read_image(path: PathLike) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     import cv2
 
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    image = None
+    if data.size:
+        with _opencv_quiet(cv2):  # a failure gets our one-line message below, not OpenCV's log lines
+            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageError(
             f"{path} is not an image OpenCV can decode ({data.size} bytes); use PNG, JPEG, PPM/PGM, TIFF or BMP"

@@ -70,3 +70,43 @@ def bench_plan(choice, config: NotebookSettings) -> Tuple[Dict[str, object], str
     if config.quick:
         plan.update(rounds=1, min_pass_s=0.1, min_frames=2, max_frames=4)
     return plan, note
+
+
+def expected_output(nb, title: str) -> str:
+    """Markdown of an executed notebook (nbformat node): each code cell and the text it printed, pictures noted, so
+    that a board user sees what to expect (docs/notebooks/, written by tools/render_notebooks.py)."""
+    lines = [
+        f"# {title}: expected output",
+        "",
+        "What the notebook printed on a PC (the INT8 DPU emulation, `SUPERPOINT_DPU_NOTEBOOK_QUICK=1`: small inputs),",
+        "written by `python tools/render_notebooks.py`. On the board the backend line names the DPU, the times are the",
+        "board's and the sizes are the full ones; the numbers of keypoints and matches are of the same order.",
+        "",
+    ]
+    for cell in nb.cells:
+        if cell.cell_type != "code":
+            continue
+        lines += ["```python", cell.source.rstrip(), "```", ""]
+        text = "".join(o.get("text", "") for o in cell.outputs if o.get("output_type") == "stream").rstrip()
+        text += "".join(
+            o.get("data", {}).get("text/plain", "") for o in cell.outputs if o.get("output_type") == "execute_result"
+        )
+        if text:
+            lines += ["```text", text, "```", ""]
+        if any("image/png" in o.get("data", {}) for o in cell.outputs):
+            lines += ["*(a picture)*", ""]
+    return "\n".join(lines)
+
+
+def code_blocks(markdown: str) -> list:
+    """The ```python blocks of a markdown text, in order (to check a rendering against the notebook's cells)."""
+    blocks, current = [], None
+    for line in markdown.splitlines():
+        if current is None and line == "```python":
+            current = []
+        elif current is not None and line == "```":
+            blocks.append("\n".join(current))
+            current = None
+        elif current is not None:
+            current.append(line)
+    return blocks

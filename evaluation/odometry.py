@@ -374,8 +374,13 @@ def _step(
             motion[:3, 3] *= scale
             scale_note = f"scale {scale:.4g} ({why})"
         ok, reason, fallback = True, "", ""
-    except StepFailure as exc:
-        ok, reason = False, str(exc)
+    except (StepFailure, cv2.error) as exc:  # cv2.error: a degenerate geometry (e.g. a frame listed twice)
+        ok, reason = (
+            False,
+            str(exc)
+            if isinstance(exc, StepFailure)
+            else "OpenCV could not estimate the motion: " + (str(exc).strip().splitlines()[-1][:160]),
+        )
         if last_motion is not None:
             motion, fallback = last_motion, "last motion"
         else:

@@ -184,7 +184,12 @@ def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
 
 
 def poses_from_tum_rows(values: np.ndarray) -> np.ndarray:
-    """[N, 4, 4] from rows tx ty tz qx qy qz qw."""
+    """[N, 4, 4] from rows tx ty tz qx qy qz qw; SequenceError for a quaternion that is not a rotation."""
+    norms = np.linalg.norm(values[:, 3:7], axis=1)
+    if not (np.isfinite(values).all() and (norms > 1e-6).all()):
+        raise SequenceError(
+            "a pose holds a quaternion of length 0 or a non-finite value; qx qy qz qw must be a rotation"
+        )
     poses = np.tile(np.eye(4), (len(values), 1, 1))
     poses[:, :3, :3] = quaternion_to_matrix(values[:, 3:7])
     poses[:, :3, 3] = values[:, :3]
@@ -195,7 +200,14 @@ def _data_lines(path: Path) -> List[Tuple[int, List[str]]]:
     if not path.is_file():
         raise SequenceError(f"{path} does not exist")
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise SequenceError(
+            f"{path} is not a text file (byte {exc.start} is not UTF-8); a TUM list holds lines of numbers and "
+            "file names"
+        ) from None
+    for number, line in enumerate(text.splitlines(), 1):
         line = line.replace(",", " ").strip()
         if line and not line.startswith("#"):
             rows.append((number, line.split()))
@@ -213,6 +225,10 @@ def _floats(path: Path, columns: int) -> np.ndarray:
         raise SequenceError(
             f"{path} must hold {columns} numbers a line; line(s) {bad[:5] or 'none'} do not ({len(values)} good lines)"
         )
+    lines = [n for n, parts in rows if len(parts) >= columns]
+    infinite = [lines[k] for k in np.flatnonzero(~np.isfinite(values).all(axis=1))]
+    if infinite:
+        raise SequenceError(f"{path} holds an infinite or NaN value on line(s) {infinite[:5]}")
     return values
 
 
@@ -277,7 +293,7 @@ def detect_tum_camera(root: Path) -> Optional[Camera]:
     texts = [root.name.lower()]
     gt = root / "groundtruth.txt"
     if gt.is_file():
-        with gt.open() as handle:
+        with gt.open(errors="replace") as handle:  # only the header is read here; _data_lines checks the file
             texts += [line.lower() for _, line in zip(range(5), handle) if line.startswith("#")]
     for text in texts:
         match = re.search(r"(?:freiburg|fr)([123])(?![0-9])", text)

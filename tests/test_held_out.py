@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from superpoint_dpu.cli import main
 from superpoint_dpu.evaluation.held_out import discover, tables
 
@@ -57,4 +59,6 @@ def test_tables_pair_int8_with_fp32_and_pool_the_sets(tmp_path, capsys):
 def test_tables_need_fp32_reports(tmp_path, capsys):
     assert main(["eval", "tables", str(tmp_path)]) == 2
     assert "no <set>_fp32.json" in capsys.readouterr().err
-    assert main(["eval", "tables", str(tmp_path / "nothing")]) == 2
+    with pytest.raises(SystemExit) as exc:  # a missing folder: argparse's error, before any work
+        main(["eval", "tables", str(tmp_path / "nothing")])
+    assert exc.value.code == 2 and "does not exist" in capsys.readouterr().err

@@ -49,7 +49,14 @@ def pc_path(monkeypatch, int8_model, tmp_path):
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs_on_the_pc_path(path, pc_path):
+    from superpoint_dpu.evaluation.notebooks import code_blocks, expected_output
+
     nb = execute(path, pc_path)
+    doc = ROOT / "docs" / "notebooks" / f"{path.stem}.md"
+    assert doc.is_file(), f"{doc} is missing: run `python tools/render_notebooks.py`"
+    rendered, stored = expected_output(nb, path.stem), doc.read_text()
+    assert code_blocks(stored) == code_blocks(rendered), f"{doc} is out of date: run `python tools/render_notebooks.py`"
+    assert stored.count("```text") == rendered.count("```text")
     assert "INT8 DPU emulation" in first_output(nb) or path.stem.startswith("04")
     if not path.stem.startswith("04"):
         assert images_in(nb) >= 1

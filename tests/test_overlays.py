@@ -166,7 +166,9 @@ def test_the_environment_overrides_and_completes_the_device_tree(clean_env, tmp_
 
 def test_an_unknown_board_is_refused_with_what_was_seen(clean_env, tmp_path):
     set_model(clean_env, tmp_path, b"ZynqMP SMK-K26 Rev1/B/A\x00")
-    with pytest.raises(ConfigError, match=r"reads 'ZynqMP SMK-K26 Rev1/B/A' and \$BOARD is not set; pass board="):
+    with pytest.raises(
+        ConfigError, match=r"reads 'ZynqMP SMK-K26 Rev1/B/A' and \$BOARD is not set; set \$SUPERPOINT_DPU_BOARD"
+    ):
         detect_board()
     clean_env.setenv(PYNQ_BOARD_ENV, "Pynq-Z2")
     with pytest.raises(ConfigError, match=r"\$BOARD is 'Pynq-Z2', which is not a supported board"):
