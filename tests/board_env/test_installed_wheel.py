@@ -41,6 +41,10 @@ def test_this_is_the_boards_environment_with_the_installed_wheel():
 
     assert numpy.__version__.startswith("1.26."), numpy.__version__
     assert [m for m in HOST_ONLY if importlib.util.find_spec(m) is not None] == []
+    # what the README's board install brings and the notebooks need: matplotlib (01, 02) and evo (03), the [eval] extra
+    assert [
+        m for m in ("matplotlib", "evo", "cv2", "tqdm", "google.protobuf") if importlib.util.find_spec(m) is None
+    ] == []
     package = Path(superpoint_dpu.__file__).resolve()
     assert Path(sys.prefix).resolve() in package.parents, f"{package} is not the installed wheel"
     for name in (
