@@ -20,13 +20,15 @@ XMODEL = DATA / "xmodels" / "tf2_custom_op_vai25_kv260.xmodel"
 VOXELNET = DATA / "xmodels" / "VoxelNet_int_vai30.xmodel"
 
 
-def _run(capsys, *argv):
-    """(exit code, stderr) of the CLI; argparse's own errors exit through SystemExit."""
+def _run(capsys, *argv, out=None):
+    """(exit code, stderr) of the CLI, appending stdout to ``out`` if given; argparse exits through SystemExit."""
     try:
         code = main(list(map(str, argv)))
     except SystemExit as exc:
         code = exc.code
     captured = capsys.readouterr()
+    if out is not None:
+        out.append(captured.out)
     return code, captured.err.strip()
 
 
@@ -49,14 +51,16 @@ def _one_line_error(code, err, *words):
         (["detect", TUM[0], "--nms-radius", "-1"], ["--nms-radius", ">= 0"]),
         (["detect", TUM[0], "--threshold", "2"], ["--threshold", "between 0 and 1"]),
         (["detect", TUM[0], "/nonexistent.png"], ["/nonexistent.png", "does not exist"]),
-        (["detect", TUM[0], "--json", "/nonexistent/dir/out.json"], ["--json", "/nonexistent/dir", "does not exist"]),
+        (["detect", TUM[0], "--json", "MISSING/out.json"], ["--json", "MISSING", "does not exist"]),
         (["match", TUM[0], TUM[1], "--homography", "/nonexistent"], ["--homography", "does not exist"]),
     ],
 )
 def test_bad_arguments_are_refused_before_any_work_naming_the_flag(capsys, tmp_path, argv, words):
+    missing = tmp_path / "missing"
+    argv = [str(a).replace("MISSING", str(missing)) for a in argv]
     code, err = _run(capsys, *argv)
-    _one_line_error(code, err, *words)
-    assert not Path("/nonexistent/dir").exists()
+    _one_line_error(code, err, *[w.replace("MISSING", str(missing)) for w in words])
+    assert not missing.exists()  # never created silently
 
 
 def test_version(capsys):
@@ -98,9 +102,9 @@ def test_files_that_are_not_weights_are_named_for_what_they_are(capsys, tmp_path
     assert "weights_only" not in err and "KeyError" not in err
 
 
-def test_every_install_hint_names_the_extra_that_has_the_package():
+def test_every_install_hint_names_the_extra_that_has_the_package(root=ROOT):
     tomllib = pytest.importorskip("tomllib")
-    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    extras = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     names = {
         e: {r.split(">")[0].split("=")[0].split(";")[0].split("[")[0].strip() for r in reqs}
         for e, reqs in extras.items()
@@ -108,7 +112,7 @@ def test_every_install_hint_names_the_extra_that_has_the_package():
     distribution = {"quark": "amd-quark", "pynq_dpu": "pynq-dpu"}
     board_runtime = {"vart", "xir"}  # the Vitis AI runtime of the board image, next to pynq-dpu
     calls = []
-    for path in ROOT.glob("*/**/*.py"):
+    for path in root.glob("*/**/*.py"):
         if ".venv" in path.parts or "build" in path.parts or "tests" in path.parts:
             continue
         for node in ast.walk(ast.parse(path.read_text())):
@@ -189,9 +193,10 @@ def test_written_files_respect_the_umask(tmp_path):
 def test_detect_checks_every_image_before_running(capsys, tmp_path):
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not an image")
-    code, err = _run(capsys, "detect", TUM[0], bad)
+    printed = []
+    code, err = _run(capsys, "detect", TUM[0], bad, out=printed)
     _one_line_error(code, err, "bad.png")
-    assert "keypoints" not in capsys.readouterr().out
+    assert "keypoints" not in printed[0]  # the good image was not run first
 
 
 def test_inspect_exit_codes_follow_one_rule_and_are_documented(capsys, tmp_path):
