@@ -1,8 +1,10 @@
-"""Benchmark of the post-processing against the original demo's algorithm, in the same run.
+"""Benchmark of the post-processing against the original demo's, in the same run.
 
-Real network outputs (default weights, a real image) are post-processed over and over by
-the reference (runtime/reference.py), by ``ps`` and by ``ps-sparse``, in alternating rounds so
-that machine noise hits all three alike; medians after warm-up, single-threaded OpenCV.
+Real network outputs (default weights, a real image) are post-processed over and over by the original demo's
+implementation choices (evaluation/original_like.py: the baseline the speed-ups are against), by the real
+``SuperPointFrontend`` of a user's own ``demo_superpoint.py`` when given (``original``), by the clarity reference
+of the tests (runtime/reference.py, float64 with a Python loop per point), and by ``ps`` and ``ps-sparse``, in
+alternating rounds so that machine noise hits all alike; medians after warm-up, single-threaded OpenCV and torch.
 """
 
 import statistics
@@ -18,6 +20,7 @@ from ..core.contract import PostprocessConfig
 from ..core.tensors import dequantize
 from ..runtime.postprocess import postprocess
 from ..runtime.reference import reference_postprocess
+from .original_like import chw, load_original, original_like
 
 
 @dataclass
@@ -33,6 +36,8 @@ class BenchResult:
     stage_ms: Dict[str, Dict[str, float]]
     speedup: Dict[str, float]
     identical: Dict[str, bool]
+    speedup_vs_original: Dict[str, float]
+    same_keypoints_as_original: Dict[str, str]
 
     def to_dict(self):
         return asdict(self)
@@ -65,6 +70,7 @@ def run_bench(
     warmup: int = 2,
     max_keypoints: int = 1000,
     fix_points=None,
+    original=None,
 ) -> BenchResult:
     """Time reference, ps and ps-sparse on the same outputs; check that they agree.
 
@@ -74,16 +80,21 @@ def run_bench(
     fix_points = fix_points or {}
     # The reference works on float logits: int8 tensors are dequantised for it (outside the timing).
     semi, desc = (dequantize(outputs[r], fix_points.get(r)) for r in ("semi", "desc"))
+    semi_chw, desc_chw = chw(semi[0]), chw(desc[0], normalise=True)  # the original network's output, untimed
     configs = {m: PostprocessConfig(softmax=m, max_keypoints=max_keypoints) for m in ("ps", "ps-sparse")}
     runs = {
+        "original's choices": lambda: original_like(semi_chw, desc_chw),
         "reference": lambda: reference_postprocess(semi[0], desc[0], max_keypoints=max_keypoints),
         "ps": lambda: postprocess(outputs, fix_points, configs["ps"]),
         "ps-sparse": lambda: postprocess(outputs, fix_points, configs["ps-sparse"]),
     }
+    if original is not None:
+        runs["original"] = load_original(original, semi[0], desc[0])
     times: Dict[str, List[float]] = {k: [] for k in runs}
     stages: Dict[str, Dict[str, List[float]]] = {"ps": {}, "ps-sparse": {}}
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    torch_threads = _torch_threads(1)
     try:
         for _ in tqdm(range(rounds), desc="bench postprocess", unit="round"):
             for name, fn in runs.items():
@@ -98,6 +109,7 @@ def run_bench(
                         stages[name].setdefault(stage, []).append(value)
     finally:
         cv2.setNumThreads(threads)
+        _torch_threads(torch_threads)
     ref = runs["reference"]()
     dets = {m: runs[m]() for m in configs}
     identical = {
@@ -113,6 +125,10 @@ def run_bench(
         and np.array_equal(dets["ps"].scores, dets["ps-sparse"].scores)
     )
     median = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    baselines = {"original's choices": runs["original's choices"]()[0]}
+    if original is not None:
+        baselines["original"] = runs["original"]()[0][:2].T.astype(np.float32)
+    same = {f"{m} vs {b}": _same_points(dets[m].keypoints, kp) for m in configs for b, kp in baselines.items()}
     return BenchResult(
         image=image_name,
         tensors=str(outputs["semi"].dtype),
@@ -123,23 +139,48 @@ def run_bench(
         cells_evaluated=dets["ps-sparse"].cells_evaluated,
         median_ms=median,
         stage_ms={m: {s: 1e3 * statistics.median(v) for s, v in st.items()} for m, st in stages.items()},
-        speedup={m: median["reference"] / median[m] for m in configs},
+        speedup={m: median["original's choices"] / median[m] for m in configs},
         identical=identical,
+        speedup_vs_original={m: median["original"] / median[m] for m in configs} if original is not None else {},
+        same_keypoints_as_original=same,
     )
 
 
+def _torch_threads(count):
+    """Set torch's intra-op threads (the original's grid_sample); the previous count, or None without torch."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    previous = torch.get_num_threads()
+    if count is not None:
+        torch.set_num_threads(count)
+    return previous
+
+
+def _same_points(ours: np.ndarray, theirs: np.ndarray) -> str:
+    """ "identical" when both hold the same (x, y) set, else how many of each are not in the other."""
+    a = {tuple(p) for p in np.round(ours).astype(int).tolist()}
+    b = {tuple(p) for p in np.round(theirs).astype(int).tolist()}
+    return "identical" if a == b else f"{len(a - b)} of ours / {len(b - a)} of theirs differ ({len(a)} / {len(b)})"
+
+
 def format_table(result: BenchResult) -> str:
+    base = result.median_ms["original's choices"]
     lines = [
         f"post-processing of {result.tensors} heads at {result.height}x{result.width}, {result.keypoints} keypoints, "
-        f"median of {result.repeats} runs ({result.image})",
-        f"{'implementation':<14} {'median ms':>10} {'speed-up':>9}  softmax / nms / descriptors ms",
-        f"{'reference':<14} {result.median_ms['reference']:>10.2f} {1.0:>8.1f}x",
+        f"median of {result.repeats} runs ({result.image}); speed-up against the original demo's choices",
+        f"{'implementation':<20} {'median ms':>10} {'speed-up':>9}  softmax / nms / descriptors ms",
     ]
+    for name in ("original", "original's choices", "reference"):
+        if name in result.median_ms:
+            lines.append(f"{name:<20} {result.median_ms[name]:>10.2f} {base / result.median_ms[name]:>8.1f}x")
     for m in ("ps", "ps-sparse"):
         st = result.stage_ms[m]
+        versus = f"; {result.speedup_vs_original[m]:.1f}x the real original" if m in result.speedup_vs_original else ""
         lines.append(
-            f"{m:<14} {result.median_ms[m]:>10.2f} {result.speedup[m]:>8.1f}x  "
-            f"{st['softmax']:.2f} / {st['nms']:.2f} / {st['descriptors']:.2f}"
+            f"{m:<20} {result.median_ms[m]:>10.2f} {result.speedup[m]:>8.1f}x  "
+            f"{st['softmax']:.2f} / {st['nms']:.2f} / {st['descriptors']:.2f}{versus}"
         )
     lines.append(
         f"softmax stage: ps-sparse {result.stage_ms['ps']['softmax'] / result.stage_ms['ps-sparse']['softmax']:.2f}x "
@@ -148,5 +189,9 @@ def format_table(result: BenchResult) -> str:
     lines.append(
         f"ps-sparse evaluated {100 * result.cells_evaluated:.1f} % of the cells; identical results: "
         + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in result.identical.items())
+    )
+    lines.append(
+        "keypoints against the original: "
+        + ", ".join(f"{k}: {v}" for k, v in result.same_keypoints_as_original.items())
     )
     return "\n".join(lines)

@@ -48,5 +48,5 @@ def draw_matches(
     for text, colour in legend:
         cv2.line(band, (x, 38), (x + 24, 38), colour, 2, cv2.LINE_AA)
         cv2.putText(band, text, (x + 30, 42), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        x += 40 + 9 * len(text)
+        x += 30 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 24
     return np.concatenate([band, canvas])

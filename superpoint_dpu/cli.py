@@ -238,7 +238,9 @@ def cmd_bench_postprocess(args) -> int:
 
     image = args.image or sorted(sample_path("tum_fr2_desk").glob("*.png"))[0]
     outputs, fix_points = network_outputs(image, args.height, args.width, args.weights, args.model)
-    result = run_bench(outputs, str(image), repeats=args.repeats, rounds=args.rounds, fix_points=fix_points)
+    result = run_bench(
+        outputs, str(image), repeats=args.repeats, rounds=args.rounds, fix_points=fix_points, original=args.original
+    )
     print(format_table(result))
     if args.json:
         write_json_atomic(args.json, result.to_dict())
@@ -960,6 +962,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", type=input_file, help="an INT8 QDQ model: bench on its int8 heads (DPU emulation)")
     b.add_argument("--repeats", type=int, default=10, help="timed runs per round (default 10)")
     b.add_argument("--rounds", type=int, default=5, help="alternating rounds (default 5)")
+    b.add_argument(
+        "--original",
+        type=input_file,
+        help="your own copy of MagicLeap's demo_superpoint.py (github:magicleap/SuperPointPretrainedNetwork, "
+        "non-commercial, never shipped here): its SuperPointFrontend is timed on the same heads too",
+    )
     b.add_argument("--json", type=json_file, help="also write the timings as JSON")
     b.set_defaults(func=cmd_bench_postprocess)
     b = bench.add_parser(
