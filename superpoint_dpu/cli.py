@@ -181,6 +181,8 @@ def cmd_detect(args) -> int:
                 _plot_path(args.plot, k, len(args.images), name), draw_keypoints(image, feats.keypoints)
             )
             print(f"  keypoints drawn in {path}")
+    if sp.auto is not None:
+        print(sp.notes[-1])
     if args.json:
         write_json_atomic(args.json, results)
         print(f"wrote {args.json}")

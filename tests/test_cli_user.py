@@ -239,3 +239,11 @@ def test_detect_int8_without_a_model_uses_the_cached_default_and_says_which(caps
     assert main(["detect", str(small), "--backend", "int8"]) == 0
     out = capsys.readouterr().out
     assert "INT8 model: " in out and "120x160_int8.onnx (the default recipe" in out and "keypoints (int8" in out
+
+
+@requires("torch")
+def test_detect_with_placement_auto_says_what_it_chose(capsys):
+    assert main(["detect", *map(str, TUM), *map(str, TUM[:2]), "--softmax", "auto"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "softmax ps)" in out[0] and "softmax ps-sparse)" in out[-2]  # probing reports ps, then the choice
+    assert out[-1].startswith("placement auto at 480x640, over 5 frames") and "chose ps-sparse" in out[-1]
