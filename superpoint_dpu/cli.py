@@ -17,6 +17,7 @@ from .cli_args import (
     onnx_file,
     probability,
     side,
+    size,
 )
 from .core.contract import (
     BACKEND_HELP,
@@ -246,6 +247,24 @@ def cmd_bench_postprocess(args) -> int:
     print(format_table(result))
     if args.json:
         write_json_atomic(args.json, result.to_dict())
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_bench_backends(args) -> int:
+    from .core.artifacts import sample_path
+    from .core.io import write_json_atomic
+    from .evaluation.bench_backends import format_table, run_backends_bench
+    from .evaluation.softmax_bench import PAPER_SIZES
+    from .quantize.ptq import cached_int8_model
+
+    sizes = args.sizes or [(h - h % 8, w - w % 8) for h, w, _ in PAPER_SIZES]
+    image = args.image or sorted(sample_path("tum_fr2_desk").glob("*.png"))[0]
+    model = args.model or cached_int8_model(args.weights, 480, 640)
+    bench = run_backends_bench(sizes, image, model, args.weights, args.threads, args.rounds)
+    print(format_table(bench))
+    if args.json:
+        write_json_atomic(args.json, bench.to_dict())
         print(f"wrote {args.json}")
     return 0
 
@@ -972,6 +991,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--json", type=json_file, help="also write the timings as JSON")
     b.set_defaults(func=cmd_bench_postprocess)
+    b = bench.add_parser(
+        "backends", help="the backends' frame time side by side per size, as a ratio to FP32 onnxruntime"
+    )
+    b.add_argument(
+        "--sizes", type=size, nargs="+", help="HxW input sizes (default: the paper's six, cropped to multiples of 8)"
+    )
+    b.add_argument("--image", type=input_file, help="a real image fitted to each size (default: a bundled TUM frame)")
+    b.add_argument("--model", type=input_file, help="the INT8 QDQ model (default: the cached default-recipe one)")
+    _weights_option(b)
+    b.add_argument("--threads", type=int_at_least(1), help="intra-op threads of every backend (default: all cores)")
+    b.add_argument("--rounds", type=int_at_least(1), default=5, help="alternating rounds")
+    b.add_argument("--json", type=json_file, help="also write the timings as JSON")
+    b.set_defaults(func=cmd_bench_backends)
     b = bench.add_parser(
         "softmax",
         help="softmax placement ps / ps-sparse / ps-int8: stage times, serial and "
