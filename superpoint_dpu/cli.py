@@ -394,6 +394,27 @@ def cmd_eval_compare(args) -> int:
     return 0
 
 
+def cmd_eval_accumulators(args) -> int:
+    from .core.io import read_image, write_json_atomic
+    from .evaluation.accumulators import accumulator_report, format_report, to_dicts
+    from .quantize.calibration import list_images
+    from .runtime.emulation import EmulationBackend
+    from .runtime.preprocess import fit_to_size, preprocess
+
+    size = EmulationBackend(args.int8).fixed_size
+    paths = [p for folder in args.images for p in list_images(folder)][: args.max_images]
+    if not paths:
+        raise SuperPointDpuError(f"no images under {', '.join(map(str, args.images))}")
+    images = [preprocess(fit_to_size(read_image(p), *size)[0]).image for p in paths]
+    rows = accumulator_report(args.int8, images)
+    print(f"{args.int8.name} at {size[0]}x{size[1]}, {len(images)} image(s):")
+    print(format_report(rows))
+    if args.json:
+        write_json_atomic(args.json, to_dicts(rows))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_eval_tables(args) -> int:
     from .evaluation.held_out import tables
     from .evaluation.paired import parse_bar
@@ -924,6 +945,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
     e.add_argument("--json", type=json_file, help="write the differences as JSON")
     e.set_defaults(func=cmd_eval_compare)
+
+    e = ev.add_parser(
+        "accumulators",
+        help="where the float emulation could differ from the DPU: each conv's integer accumulator against 2^24, "
+        "and the output codes the float path gives differently from the exact computation",
+    )
+    e.add_argument("--int8", type=input_file, required=True, help="the INT8 QDQ model")
+    e.add_argument(
+        "--images", type=input_folder, nargs="+", required=True, help="image folder(s), searched recursively"
+    )
+    e.add_argument("--max-images", type=int_at_least(1), default=8, help="images used")
+    e.add_argument("--json", type=json_file, help="also write the per-conv rows as JSON")
+    e.set_defaults(func=cmd_eval_accumulators)
 
     e = ev.add_parser(
         "tables",
