@@ -77,6 +77,39 @@ def int8_model(tmp_path_factory, weights_path):
     return quantize_superpoint([DATA / "tum_fr2_desk"], *INT8_SIZE, out, weights=weights_path, progress=False)
 
 
+class GoldenInt8Backend:
+    """The golden heads as a DPU hands them over (int8 semi at fix point 3, desc at 7, the model-zoo softmax): a
+    numpy-only stand-in for the INT8 emulation. Each distinct input gets one of ``heads`` (those whose cell grid fits
+    it, cropped to it when ``size`` is fixed), so different images give different, reproducible features."""
+
+    name = "golden-int8"
+
+    def __init__(self, heads, size=None):
+        from superpoint_dpu.core.fixed_point import SOFTMAX_FIX_POINT, ModelSoftmax
+        from superpoint_dpu.core.tensors import TensorInfo
+
+        self.fixed_size = tuple(size) if size else None
+        shape = (1, size[0], size[1], 1) if size else (1, -1, -1, 1)
+        cells = (size[0] // 8, size[1] // 8) if size else (-1, -1)
+        self.heads = heads
+        self.input = TensorInfo("image", shape, "int8", 7)
+        self.outputs = {
+            "semi": TensorInfo("semi", (1, *cells, 65), "int8", 3),
+            "desc": TensorInfo("desc", (1, *cells, 256), "int8", 7),
+        }
+        self.softmax = ModelSoftmax(3, SOFTMAX_FIX_POINT, "DPU_ROUND", "the model-zoo recipe")
+        self._seen = {}
+
+    def run(self, x):
+        index = self._seen.setdefault((x.shape, x.tobytes()), len(self._seen))
+        hc, wc = x.shape[1] // 8, x.shape[2] // 8
+        fits = [h for h in self.heads if h["semi"].shape[1] >= hc and h["semi"].shape[2] >= wc]
+        if self.fixed_size is None:
+            fits = [h for h in fits if h["semi"].shape[1:3] == (hc, wc)]
+        heads = fits[index % len(fits)]
+        return {r: quantized(heads[r][:, :hc, :wc], fp) for r, fp in (("semi", 3), ("desc", 7))}
+
+
 def quantized(array: np.ndarray, fix_point: int) -> np.ndarray:
     """int8 version of a float tensor on the 2^-fix_point grid (half up, saturated)."""
     return np.clip(np.floor(array * 2.0**fix_point + 0.5), -128, 127).astype(np.int8)

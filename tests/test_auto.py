@@ -4,11 +4,9 @@ numpy and OpenCV only: the backends replay the golden heads (tests/data/golden_h
 
 import numpy as np
 import pytest
-from conftest import quantized
+from conftest import GoldenInt8Backend
 
 from superpoint_dpu.core.contract import PLACEMENTS
-from superpoint_dpu.core.fixed_point import SOFTMAX_FIX_POINT, ModelSoftmax
-from superpoint_dpu.core.tensors import TensorInfo
 from superpoint_dpu.runtime.auto import PROBE_FRAMES, _Sample, decide
 from superpoint_dpu.runtime.backends import Backend
 from superpoint_dpu.runtime.paced import PacedBackend
@@ -16,31 +14,6 @@ from superpoint_dpu.runtime.pipeline import SuperPoint
 
 # The paper's Table III at 416x128 (docs: EVALUATION.md): DPU inference 16.86 ms, the PS softmax 3.80 ms.
 PAPER_INFERENCE_S = 16.86e-3
-SEMI_FP = 3
-
-
-class GoldenInt8Backend:
-    """The golden heads as a DPU would hand them over (int8 with fix points, the model-zoo softmax), one set of
-    heads per distinct input image, any input size."""
-
-    name = "golden-int8"
-    fixed_size = None
-
-    def __init__(self, heads, desc_fix_point: int = 7):
-        self.heads = heads
-        self.input = TensorInfo("image", (1, -1, -1, 1), "int8", 7)
-        self.outputs = {
-            "semi": TensorInfo("semi", (1, -1, -1, 65), "int8", SEMI_FP),
-            "desc": TensorInfo("desc", (1, -1, -1, 256), "int8", desc_fix_point),
-        }
-        self.softmax = ModelSoftmax(SEMI_FP, SOFTMAX_FIX_POINT, "DPU_ROUND", "the model-zoo recipe")
-        self._seen = {}
-
-    def run(self, x):
-        index = self._seen.setdefault((x.shape, x.tobytes()), len(self._seen))
-        matching = [h for h in self.heads if h["semi"].shape[1:3] == (x.shape[1] // 8, x.shape[2] // 8)]
-        heads = matching[index % len(matching)]
-        return {"semi": quantized(heads["semi"], SEMI_FP), "desc": quantized(heads["desc"], 7)}
 
 
 def _frames(sizes, count):

@@ -1,13 +1,14 @@
 """DpuBackend on fake pynq_dpu / vart / xir modules (tests/fakes), built from the real sources (docs/TOOLCHAIN.md)."""
 
 import gc
+import importlib.util
 import sys
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BOAT, DATA, INT8_SIZE
+from conftest import BOAT, DATA, INT8_SIZE, GoldenInt8Backend
 from xmodel_factory import FP_30, write_superpoint_xmodel
 
 from superpoint_dpu.core.errors import BackendError, MissingDependencyError, XModelError
@@ -20,10 +21,14 @@ H, W = INT8_SIZE
 
 
 @pytest.fixture
-def emulation(int8_model):
-    from superpoint_dpu.runtime.emulation import EmulationBackend
+def emulation(request, real_outputs):
+    """The int8 backend the fake DPU reproduces: the real INT8 emulation where the host extras are installed, else
+    the golden heads (numpy only), so that these tests also run in the board's environment."""
+    if all(importlib.util.find_spec(m) for m in ("torch", "onnxruntime", "quark")):
+        from superpoint_dpu.runtime.emulation import EmulationBackend
 
-    return EmulationBackend(int8_model.model)
+        return EmulationBackend(request.getfixturevalue("int8_model").model)
+    return GoldenInt8Backend(real_outputs, INT8_SIZE)
 
 
 def _xmodel(tmp_path, emu, **options):
