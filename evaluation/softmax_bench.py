@@ -348,8 +348,10 @@ def bench_size(
     """
     pipelines = {p: make_pipeline(p) for p in placements}
     per_frame = 0.0
+    filled = set()  # a paced backend shared by the placements is filled with every frame's outputs once
     for sp in pipelines.values():
-        if isinstance(sp.backend, PacedBackend):
+        if isinstance(sp.backend, PacedBackend) and id(sp.backend) not in filled:
+            filled.add(id(sp.backend))
             for frame in frames:
                 sp.detect(frame)
             sp.backend.reset_counters()

@@ -88,17 +88,17 @@ def _detector_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _default_int8_model(args, image) -> None:
-    """--backend int8 without --model: the cached default-recipe model at the image's size, as demo and eval do."""
+def _default_int8_model(args, size, how: str = "") -> None:
+    """--backend int8 without --model: the cached default-recipe model at ``size`` (H, W; cropped to multiples of
+    8), the one rule of every command that runs the emulation."""
     if args.backend != "int8" or args.model is not None:
         return
     from .core.contract import CELL
-    from .core.io import read_image
     from .quantize.ptq import cached_int8_model
 
-    height, width = (d - d % CELL for d in read_image(image).shape[:2])
+    height, width = (d - d % CELL for d in size)
     args.model = cached_int8_model(args.weights, height, width)
-    print(f"INT8 model: {args.model} (the default recipe, quantised once on the bundled TUM frames, cached)")
+    print(f"INT8 model: {args.model} (the default recipe, quantised once on the bundled TUM frames, cached{how})")
 
 
 def _pipeline(args, descriptors: bool = True, softmax: Optional[str] = None):
@@ -156,7 +156,7 @@ def cmd_detect(args) -> int:
     from .evaluation.drawing import draw_keypoints
 
     images = [read_image(name) for name in args.images]  # every input is checked before any work
-    _default_int8_model(args, args.images[0])
+    _default_int8_model(args, images[0].shape[:2])
     sp = _pipeline(args, descriptors=args.descriptors)
     results = []
     for k, (name, image) in enumerate(zip(args.images, images)):
@@ -198,7 +198,7 @@ def cmd_match(args) -> int:
 
     image1, image2 = read_image(args.image1), read_image(args.image2)
     h = read_homography(args.homography) if args.homography else None
-    _default_int8_model(args, args.image1)
+    _default_int8_model(args, image1.shape[:2])
     sp = _pipeline(args)
     row = match_pair(sp, image1, image2, h)
     f1, f2 = row["features"]
@@ -273,11 +273,7 @@ def cmd_bench_softmax(args) -> int:
     from .core.io import write_json_atomic, write_text_atomic
     from .evaluation.softmax_bench import PAPER_SIZES, format_paper_comparison, format_tables, run_softmax_bench
 
-    if args.backend == "int8" and args.model is None:
-        from .quantize.ptq import cached_int8_model
-
-        args.model = cached_int8_model(args.weights, 480, 640)
-        print(f"INT8 model: {args.model} (re-targeted to each size; fix points from 480x640)")
+    _default_int8_model(args, (480, 640), "; re-targeted to each size, fix points from 480x640")
     sizes = args.sizes or [(height, width) for height, width, _ in PAPER_SIZES]
     bench = run_softmax_bench(
         args.frames,
@@ -427,11 +423,8 @@ def cmd_eval_hpatches(args) -> int:
     from .core.io import write_json_atomic
     from .evaluation.hpatches_eval import DEFAULT_SIZE, evaluate_hpatches, format_report
 
-    if args.backend == "int8" and args.model is None and args.size != "native":
-        from .quantize.ptq import cached_int8_model
-
-        args.model = cached_int8_model(args.weights, *(args.size or DEFAULT_SIZE))
-        print(f"INT8 model: {args.model} (calibrated on the bundled TUM frames)")
+    if args.size != "native":
+        _default_int8_model(args, args.size or DEFAULT_SIZE)
     placements = list(dict.fromkeys(args.softmax))
     if args.detector:
         from .evaluation.anchors import OpenCvDetector
@@ -465,14 +458,10 @@ def cmd_eval_vo(args) -> int:
     if args.frames:
         sequence = sequence.select(args.frames)
     size = args.size
-    if args.backend == "int8" and args.model is None:
-        from .quantize.ptq import cached_int8_model
-
-        if size is None:
-            height, width = read_image(sequence.frames[0].image).shape[:2]
-            size = (height - height % 8, width - width % 8)
-        args.model = cached_int8_model(args.weights, *size)
-        print(f"INT8 model: {args.model}")
+    if args.backend == "int8" and args.model is None and size is None:
+        height, width = read_image(sequence.frames[0].image).shape[:2]
+        size = (height - height % 8, width - width % 8)
+    _default_int8_model(args, size)
     sp = _pipeline(args)
     size = size or getattr(sp.backend, "fixed_size", None)
     config = OdometryConfig(mode=args.mode, reprojection_px=args.reprojection_px, iterations=args.iterations)

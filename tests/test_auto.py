@@ -7,6 +7,7 @@ import pytest
 from conftest import GoldenInt8Backend
 
 from superpoint_dpu.core.contract import PLACEMENTS
+from superpoint_dpu.core.errors import ConfigError
 from superpoint_dpu.runtime.auto import PROBE_FRAMES, _Sample, decide
 from superpoint_dpu.runtime.backends import Backend
 from superpoint_dpu.runtime.paced import PacedBackend
@@ -23,7 +24,7 @@ def _frames(sizes, count):
 
 def test_golden_backend_follows_the_protocol(real_outputs):
     assert isinstance(GoldenInt8Backend(real_outputs), Backend)
-    with pytest.raises(Exception, match="lacks"):
+    with pytest.raises(ConfigError, match="lacks"):
         SuperPoint(object())
 
 

@@ -22,7 +22,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -46,7 +46,7 @@ class _TimeOut(BaseException):
     pass
 
 
-def mutate(data: bytes, rng: np.random.Generator) -> (bytes, str):
+def mutate(data: bytes, rng: np.random.Generator) -> Tuple[bytes, str]:
     """One random corruption of ``data``: flipped bytes, a truncation, inserted or zeroed bytes, a duplicated
     chunk, or a damaged header."""
     data = bytearray(data)
@@ -78,7 +78,7 @@ def mutate(data: bytes, rng: np.random.Generator) -> (bytes, str):
 _TOKENS = ("nan", "inf", "-inf", "1e308", "-0", "", "abc", "0", "1e-320", "999999999999999999999", ",", "#")
 
 
-def mutate_text(data: bytes, rng: np.random.Generator) -> (bytes, str):
+def mutate_text(data: bytes, rng: np.random.Generator) -> Tuple[bytes, str]:
     """One corruption of a text file that keeps it text: a token replaced (nan, inf, huge, empty, a word), a
     number scaled, a line deleted or duplicated."""
     lines = data.decode("utf-8").splitlines()
@@ -108,7 +108,7 @@ def mutate_text(data: bytes, rng: np.random.Generator) -> (bytes, str):
     return ("\n".join(lines) + "\n").encode(), what
 
 
-def run_cli(argv: List[str], outputs: List[Path], time_limit_s: float = TIME_LIMIT_S) -> (str, str):
+def run_cli(argv: List[str], outputs: List[Path], time_limit_s: float = TIME_LIMIT_S) -> Tuple[str, str]:
     """(result, detail) of ``superpoint-dpu argv`` in this process (see the module docstring)."""
     from superpoint_dpu.cli import main
 
