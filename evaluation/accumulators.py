@@ -111,6 +111,35 @@ def accumulator_report(model_path, images: Sequence[np.ndarray]) -> List[ConvAcc
     return [ConvAccumulators(n, t[0], t[1] / t[2], t[2], t[3]) for n, t in totals.items()]
 
 
+@dataclass
+class OutputBytes:
+    """How many output bytes of the integer emulation differ from the float path's, over the images."""
+
+    images: int
+    semi_differing: int
+    desc_differing: int
+    semi_bytes: int
+    desc_bytes: int
+
+
+def compare_emulations(model_path, images: Sequence[np.ndarray]) -> OutputBytes:
+    """Run both emulations (integer, and float on the int8 grid) on ``images`` ([H, W] in [0, 1]) and count the
+    int8 output codes that differ."""
+    from ..runtime.emulation import EmulationBackend
+    from ..runtime.preprocess import quantize_input
+
+    integer = EmulationBackend(model_path)
+    floated = EmulationBackend(model_path, arithmetic="float")
+    counts = {"semi": [0, 0], "desc": [0, 0]}
+    for image in images:
+        x = quantize_input(image, integer.input.fix_point)
+        a, b = integer.run(x), floated.run(x)
+        for role, c in counts.items():
+            c[0] += int((a[role] != b[role]).sum())
+            c[1] += a[role].size
+    return OutputBytes(len(images), counts["semi"][0], counts["desc"][0], counts["semi"][1], counts["desc"][1])
+
+
 def format_report(rows: List[ConvAccumulators]) -> str:
     lines = [f"{'conv':<24} {'max |acc|':>12} {'>= 2^24':>9} {'codes differing':>16}"]
     for r in rows:

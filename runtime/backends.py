@@ -81,6 +81,13 @@ class TorchBackend:
         return {"semi": nchw_to_nhwc(semi.cpu().numpy()), "desc": nchw_to_nhwc(desc.cpu().numpy())}
 
 
+def default_threads() -> int:
+    """All the cores this process may use."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def onnx_session(path: Path, threads: Optional[int]):
     ort = require("onnxruntime", "host")
     if not path.is_file():

@@ -5,10 +5,11 @@ itself, half up, saturated). Outputs: int8 NHWC ``semi`` [1, H/8, W/8, 65] and `
 [1, H/8, W/8, 256] with their fix points, told apart by channel count. Its ``softmax`` is the model-zoo CPU
 subgraph fix2float -> softmax -> float2fix (fix point 7) that a compiled xmodel carries, for placement ps-int8.
 
-Inside, onnxruntime computes in float on the int8 grid: the int8 input is dequantised exactly
-(q * 2**-fp), the model's own QuantizeLinear re-quantises it without change, and the outputs
-(already on their grids) are re-quantised exactly to int8. Where this differs from the DPU
-(rounding of ties inside the graph, float32 accumulation) is documented in docs/EMULATION.md.
+Inside, by default (``arithmetic="integer"``), onnxruntime computes on the int8 codes: the QDQ model is rewritten
+into integer convolutions with int32 accumulators and the DPU's requantisation (runtime/integer_graph.py).
+``arithmetic="float"`` keeps the former path for one release, for comparison: float convolutions on values of the
+int8 grid, each activation quantiser rewritten to round ties up (``with_dpu_rounding``); it is exact only while the
+accumulators stay below 2**24. docs/EMULATION.md lists what remains different from the DPU.
 """
 
 import math
@@ -141,32 +142,49 @@ def with_dpu_rounding(model):
     return m
 
 
+ARITHMETICS = ("integer", "float")
+
+
 class EmulationBackend:
     """The INT8 QDQ model in onnxruntime with the DPU's int8 NHWC input/output contract.
 
-    ``rounding="dpu"`` (default) rewrites every activation quantiser to round ties up as the DPU
-    does (``with_dpu_rounding``); ``rounding="onnxruntime"`` keeps QuantizeLinear's ties-to-even.
+    ``arithmetic="integer"`` (default): integer convolutions, exact (``integer_graph``). ``arithmetic="float"``:
+    float convolutions on the int8 grid; there ``rounding="dpu"`` (default) rewrites every activation quantiser to
+    round ties up as the DPU does and ``rounding="onnxruntime"`` keeps QuantizeLinear's ties-to-even.
+    ``threads``: onnxruntime's intra-op threads (default: every core this process may use).
     """
 
     name = "int8"
 
-    def __init__(self, model, threads: Optional[int] = None, rounding: str = "dpu"):
+    def __init__(self, model, threads: Optional[int] = None, rounding: str = "dpu", arithmetic: str = "integer"):
         onnx = require("onnx", "host")
-        from .backends import describe_onnx_model, onnx_session
+        from .backends import default_threads, describe_onnx_model, onnx_session
 
         if rounding not in ("dpu", "onnxruntime"):
             raise BackendError(f"rounding must be 'dpu' or 'onnxruntime', got {rounding!r}")
+        if arithmetic not in ARITHMETICS:
+            raise BackendError(f"arithmetic must be one of {ARITHMETICS}, got {arithmetic!r}")
+        if arithmetic == "integer" and rounding != "dpu":
+            raise BackendError("rounding='onnxruntime' exists only in the float emulation: pass arithmetic='float'")
+        self.threads = threads or default_threads()
         self.model_path = Path(model)
-        session = onnx_session(self.model_path, threads)
+        session = onnx_session(self.model_path, self.threads)
         (height, width), roles = describe_onnx_model(session, self.model_path)
         try:
             proto = onnx.load(str(self.model_path), load_external_data=False)
         except Exception as exc:
             raise ModelError(f"{self.model_path}: cannot read the ONNX graph ({exc})") from exc
         fp_in, fp_out = qdq_io_fix_points(proto)
-        if rounding == "dpu":
-            session = _session_from_proto(with_dpu_rounding(proto), threads)
-        self.rounding = rounding
+        self.arithmetic, self.rounding, self.layers = arithmetic, rounding, []
+        self._zero: Dict[str, int] = {}
+        if arithmetic == "integer":
+            from .integer_graph import integer_graph
+
+            graph = integer_graph(proto)
+            session = _session_from_proto(graph.model, self.threads)
+            self.layers, self._zero = graph.layers, graph.output_zero
+        elif rounding == "dpu":
+            session = _session_from_proto(with_dpu_rounding(proto), self.threads)
         self._session, self._roles = session, roles
         self._input_name = session.get_inputs()[0].name
         self.fixed_size = (height, width)
@@ -185,14 +203,26 @@ class EmulationBackend:
 
     def run(self, x: np.ndarray) -> Dict[str, np.ndarray]:
         check_input(x, self.input, self.fixed_size)
-        real = fix2float(x, self.input.fix_point).reshape(1, 1, x.shape[1], x.shape[2])
         names = [self._roles["semi"], self._roles["desc"]]
+        if self.arithmetic == "integer":
+            codes = (x.view(np.uint8) ^ np.uint8(128)).reshape(1, 1, x.shape[1], x.shape[2])  # code + 128
+            semi, desc = self._session.run(names, {self._input_name: codes})
+            return {
+                role: _codes(out, self._zero[name]) for role, name, out in zip(("semi", "desc"), names, (semi, desc))
+            }
+        real = fix2float(x, self.input.fix_point).reshape(1, 1, x.shape[1], x.shape[2])
         semi, desc = self._session.run(names, {self._input_name: real})
         out = {
             "semi": to_int8(nchw_to_nhwc(semi), self.outputs["semi"]),
             "desc": to_int8(nchw_to_nhwc(desc), self.outputs["desc"]),
         }
         return out
+
+
+def _codes(out: np.ndarray, zero: int) -> np.ndarray:
+    """int8 NHWC codes of an integer-graph output (uint8 NCHW holding code + zero)."""
+    nhwc = nchw_to_nhwc(out)
+    return (nhwc ^ np.uint8(128)).view(np.int8) if zero == 128 else nhwc.view(np.int8)
 
 
 def _session_from_proto(model, threads: Optional[int]):

@@ -391,8 +391,10 @@ def cmd_eval_compare(args) -> int:
 
 
 def cmd_eval_accumulators(args) -> int:
+    from dataclasses import asdict
+
     from .core.io import read_image, write_json_atomic
-    from .evaluation.accumulators import accumulator_report, format_report, to_dicts
+    from .evaluation.accumulators import accumulator_report, compare_emulations, format_report, to_dicts
     from .quantize.calibration import list_images
     from .runtime.emulation import EmulationBackend
     from .runtime.preprocess import fit_to_size, preprocess
@@ -405,8 +407,16 @@ def cmd_eval_accumulators(args) -> int:
     rows = accumulator_report(args.int8, images)
     print(f"{args.int8.name} at {size[0]}x{size[1]}, {len(images)} image(s):")
     print(format_report(rows))
+    above = [r for r in rows if r.fraction_at_or_above_2_24 > 0]
+    pixels = sum(r.fraction_at_or_above_2_24 * r.outputs for r in rows) / max(sum(r.outputs for r in rows), 1)
+    print(f"convs with an accumulator at or above 2^24: {len(above)} of {len(rows)} ({100 * pixels:.6f} % of outputs)")
+    bytes_ = compare_emulations(args.int8, images)
+    print(
+        f"integer emulation against the float path: {bytes_.semi_differing} of {bytes_.semi_bytes} semi and "
+        f"{bytes_.desc_differing} of {bytes_.desc_bytes} desc output bytes differ"
+    )
     if args.json:
-        write_json_atomic(args.json, to_dicts(rows))
+        write_json_atomic(args.json, {"convs": to_dicts(rows), "output_bytes": asdict(bytes_)})
         print(f"wrote {args.json}")
     return 0
 

@@ -59,3 +59,5 @@ def test_the_real_int8_model_stays_below_2_24_and_the_float_path_is_exact_there(
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("/")]
     assert len(rows) == 22 and all(" 0.0000% " in r and r.split()[-3] == "0" for r in rows), out
+    assert "convs with an accumulator at or above 2^24: 0 of 22" in out
+    assert "integer emulation against the float path: 0 of " in out and " 0 of " in out.split("semi and")[1], out

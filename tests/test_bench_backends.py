@@ -17,4 +17,5 @@ def test_bench_backends_times_every_backend_against_onnxruntime(int8_model, tmp_
     assert report["threads"] == 1 and (size["height"], size["width"]) == (64, 80)
     assert size["ratio"]["onnx"] == 1.0 and all(v > 0 for v in size["median_ms"].values())
     assert all(len(v) == 2 for v in size["rounds_ms"].values())
-    assert "INT8 emulation" in capsys.readouterr().out
+    assert size["identical"] and set(size["median_ms"]) == {"torch", "onnx", "int8-float", "int8"}
+    assert "INT8 emulation, integer" in capsys.readouterr().out

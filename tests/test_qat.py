@@ -140,6 +140,10 @@ def test_export_round_trip_reproduces_training_outputs(trained, tmp_path, weight
     assert emulation.outputs["semi"].fix_point == fps["semi"] and emulation.input.fix_point == fps["input"]
     image = preprocess(fit_to_size(read_image(BOAT / "1.png"), height, width)[0]).image
     got = emulation.run(quantize_input(image, emulation.input.fix_point))
+    floated = EmulationBackend(report.int8_model, arithmetic="float").run(
+        quantize_input(image, emulation.input.fix_point)
+    )
+    assert all(np.array_equal(got[r], floated[r]) for r in ("semi", "desc"))  # integer = float path (below 2^24)
     with torch.no_grad():
         semi, desc = model(torch.from_numpy(image)[None, None])
     for role, tensor in (("semi", semi), ("desc", desc)):
@@ -227,6 +231,8 @@ def test_low_bit_variant_exports_qdq_and_qonnx(float_model, images, tmp_path, we
     emulation = EmulationBackend(report.int8_model)
     image = images.images[0]
     got = emulation.run(quantize_input(image, 7))
+    floated = EmulationBackend(report.int8_model, arithmetic="float").run(quantize_input(image, 7))
+    assert all(np.array_equal(got[r], floated[r]) for r in ("semi", "desc"))  # the clips on the integer codes
     with torch.no_grad():
         semi, _ = model.eval()(torch.from_numpy(image)[None, None])
     expected = _codes(semi[0].permute(1, 2, 0).numpy(), model.fix_points()["semi"])
