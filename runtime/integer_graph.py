@@ -21,6 +21,7 @@ QuantizeLinear`` becomes one integer convolution whose int32 accumulator is exac
 Max-pool runs on the codes (the offset keeps their order). The graph's outputs are uint8 with their zero point.
 """
 
+import functools
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
@@ -343,11 +344,7 @@ def probe_exact(weights: str) -> bool:
     return True
 
 
-_KERNELS: Dict[str, str] = {}
-
-
+@functools.lru_cache(maxsize=None)
 def kernels() -> str:
-    """The fastest weight kind whose QLinearConv is exact on this machine ("s8", "u8"), else "exact"."""
-    if "choice" not in _KERNELS:
-        _KERNELS["choice"] = next((kind for kind in ("s8", "u8") if probe_exact(kind)), "exact")
-    return _KERNELS["choice"]
+    """The fastest weight kind whose QLinearConv is exact on this machine ("s8", "u8"), else "exact" (probed once)."""
+    return next((kind for kind in ("s8", "u8") if probe_exact(kind)), "exact")
