@@ -32,7 +32,7 @@ from ..runtime.emulation import EmulationBackend
 from ..runtime.pipeline import SuperPoint
 from ..runtime.preprocess import float_input, preprocess, quantize_input
 from .detector_metrics import matching_metrics
-from .paired import PairedDifference, compare, format_differences
+from .paired import PairedDifference, compare, format_differences, mean_interval
 from .stages import format_stages, nearest_distances
 
 
@@ -152,7 +152,10 @@ def fidelity(
         list(int8.fixed_size),
         len(pre_images),
         tensors,
-        {k: float(np.mean(v)) for k, v in agree.items()},
+        {
+            **{k: float(np.mean(v)) for k, v in agree.items()},
+            **{f"{k}_interval": list(mean_interval(v)) for k, v in agree.items() if k.endswith("1px")},
+        },
         {
             "median": float(np.median(cosines)) if cosines else float("nan"),
             "mean": float(np.mean(cosines)) if cosines else float("nan"),
@@ -234,6 +237,13 @@ def pair_metrics(
     return rows, means
 
 
+def _interval_text(interval) -> str:
+    """ " (FP32 kept within 1 px: 95 % [low, high] over images)" when there is one."""
+    if not interval or not np.all(np.isfinite(interval)):
+        return ""
+    return f" (FP32 within 1 px: 95 % interval over the images [{interval[0]:.3f}, {interval[1]:.3f}])"
+
+
 def format_report(report: FidelityReport) -> str:
     t = report.tensors
     lines = [
@@ -243,11 +253,12 @@ def format_report(report: FidelityReport) -> str:
         f"{t['semi']['max_error_steps']:.0f} steps of 2^{-t['semi']['fix_point']}",
         f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
         f"{t['desc']['max_error_steps']:.0f} steps of 2^{-t['desc']['fix_point']}",
-        "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}".format(
+        "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}{}".format(
             report.keypoints["int8_within_1px"],
             report.keypoints["int8_within_3px"],
             report.keypoints["fp32_within_1px"],
             report.keypoints["fp32_within_3px"],
+            _interval_text(report.keypoints.get("fp32_within_1px_interval")),
         ),
         f"descriptor cosine at FP32 keypoints: median {report.descriptor_cosine['median']:.3f}, "
         f"mean {report.descriptor_cosine['mean']:.3f}; ps-sparse evaluated "

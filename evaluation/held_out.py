@@ -31,6 +31,8 @@ LABELS = {
     "qat8": "QAT INT8, defaults",
     "qat8_d4": "QAT INT8, distillation 4",
     "qat4": "QAT INT4, distillation 4",
+    "qatfid": "QAT INT8, fidelity, 200 steps on whole 240x320 images (exploratory)",
+    "qatfidc": "QAT INT8, fidelity, 400 steps on 240x320 crops at 480x640",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),
@@ -141,7 +143,8 @@ def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[
 
 def kept_table(folder: Path) -> List[str]:
     lines = [
-        "| references | model | FP32 points with an INT8 point within 1 / 3 px (10th percentile at 1 px) | "
+        "| references | model | FP32 points with an INT8 point within 1 [95 % over the images] / 3 px (10th "
+        "percentile at 1 px) | "
         "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) |",
         "|---|---|---|---|---|",
     ]
@@ -152,8 +155,10 @@ def kept_table(folder: Path) -> List[str]:
             k, c = report["keypoints"], report["descriptor_cosine"]
             rows = report.get("stages", {}).get("rows", [])
             p10 = f" ({rows[-1]['keypoints_kept_p10']:.3f})" if rows else ""
+            low, high = k.get("fp32_within_1px_interval") or (None, None)
+            interval = f" [{low:.3f}, {high:.3f}]" if low is not None else ""
             lines.append(
-                f"| {r} ({report['images']}) | {label(names[path])} | {k['fp32_within_1px']:.3f} / "
+                f"| {r} ({report['images']}) | {label(names[path])} | {k['fp32_within_1px']:.3f}{interval} / "
                 f"{k['fp32_within_3px']:.3f}{p10} | {k['int8_within_1px']:.3f} / {k['int8_within_3px']:.3f} | "
                 f"{c['median']:.3f} |"
             )

@@ -41,6 +41,11 @@ for q in "qat8:--bits 8" "qat8_d4:--bits 8 --distill 4" "qat4:--bits 4 --distill
       --exclude "$S/homography" "$S/images" --out "$O/qat/$name" --labels "$O/qat/labels" ${q#*:}
   MODEL[$name]="$O/qat/$name/export/superpoint_qat_int${name:3:1}_480x640.onnx"
 done
+# the fidelity objective (no labels): 400 steps on 240x320 crops of the images at 480x640
+MODEL[qatfidc]="$O/qat/qatfidc/export/superpoint_qat_int8_480x640.onnx"
+# shellcheck disable=SC2086
+[ -f "${MODEL[qatfidc]}" ] || timed $B qat --images $TRAIN --exclude "$S/homography" "$S/images" --out "$O/qat/qatfidc" \
+    --bits 8 --objective fidelity --image-size 480x640 --steps 400
 
 # 3. every run: FP32, the anchors, each INT8 model with both placements (one network run per image serves both)
 run() { local set=$1 name=$2; shift 2
@@ -50,13 +55,13 @@ for set in real outdoor_v outdoor_i indoor_v; do
   run "$set" fp32 --backend torch
   run "$set" sift --detector sift
   run "$set" orb --detector orb
-  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps ps-int8; done
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps ps-int8; done
 done
 
 # 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)
 FP32="${MODEL[ptq]%.onnx}_fp32.onnx"
 for r in real outdoor indoor; do
-  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4; do
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc; do
     [ -f "$O/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$FP32" --int8 "${MODEL[$name]}" --images "$O/refs/$r" \
         --sensitivity-images 0 --stages --json "$O/fid_${r}_${name}.json"
   done

@@ -102,6 +102,17 @@ def _totals(rows: Sequence[dict], config: str, metric: str, groups: Dict[str, in
     return num, den
 
 
+def mean_interval(values: Sequence[float], level: float = 0.95, resamples: int = 2000, seed: int = 0):
+    """(low, high): the percentile bootstrap interval of the mean of independent ``values`` (e.g. one per image)."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) < 2:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), (resamples, len(values)))].mean(axis=1)
+    tail = 100 * (1 - level) / 2
+    return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
+
+
 def verdict(low: float, high: float, bar: float) -> str:
     """ "within" (the whole interval of the loss below the bar), "outside" (all above), else "undecided"."""
     if high < bar:

@@ -11,7 +11,7 @@ reused when the settings, size, weights and image file are the same.
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -140,10 +140,14 @@ def make_labels(
     weights=None,
     device: str = "cpu",
     progress: bool = True,
+    part: Tuple[int, int] = (0, 1),
 ) -> Path:
     """Labels of preprocessed ``images`` [N, H, W] (files ``paths``) into ``out_dir``; returns labels.json.
 
-    Cached: an image whose .npz exists for the same settings and file hash is not recomputed.
+    Cached: an image whose .npz exists for the same settings and file hash is not recomputed. ``part`` (rank,
+    world): make only the images k with k % world == rank and write their index as labels.part<rank>.json, for
+    ``merge_label_parts`` to join once every rank is done (each image's homographies are seeded by its index, so
+    the labels are the same on any number of ranks).
     """
     from ..models.weights import load_superpoint
 
@@ -157,9 +161,9 @@ def make_labels(
     same = {k: old.get(k) for k in settings} == settings
     old_files = {e["file"]: e for e in old.get("labels", [])} if same else {}
     entries: List[Dict] = []
-    for k, (image, path) in enumerate(
-        tqdm(list(zip(images, paths)), desc="homographic adaptation", unit="img", disable=not progress)
-    ):
+    rank, world = part
+    mine = [(k, image, path) for k, (image, path) in enumerate(zip(images, paths)) if k % world == rank]
+    for k, image, path in tqdm(mine, desc="homographic adaptation", unit="img", disable=not progress):
         target = label_file(out_dir, k, path)
         key = _file_key(path)
         cached = old_files.get(target.name)
@@ -169,8 +173,26 @@ def make_labels(
             write_bytes_atomic(target, _npz_bytes(label))
             cached = {"file": target.name, "image": str(path), "image_sha256": key, "points": int(len(label.keypoints))}
         entries.append({**cached, "image": str(path)})  # same file and content, maybe another folder now
+    if world > 1:
+        return write_json_atomic(out_dir / f"labels.part{rank}.json", {**settings, "labels": entries})
     write_json_atomic(index_path, {**settings, "labels": entries})
     return index_path
+
+
+def merge_label_parts(out_dir, world: int) -> Path:
+    """Join the ``world`` part indices ``make_labels(part=...)`` wrote into labels.json, in image order."""
+    out_dir = Path(out_dir)
+    parts = [json.loads((out_dir / f"labels.part{r}.json").read_text()) for r in range(world)]
+    settings = {k: v for k, v in parts[0].items() if k != "labels"}
+    if any({k: v for k, v in p.items() if k != "labels"} != settings for p in parts):
+        raise ConfigError(f"the label parts in {out_dir} were made with different settings; make them again")
+    entries = [None] * sum(len(p["labels"]) for p in parts)
+    for r, p in enumerate(parts):
+        entries[r::world] = p["labels"]
+    index = write_json_atomic(out_dir / "labels.json", {**settings, "labels": entries})
+    for r in range(world):
+        (out_dir / f"labels.part{r}.json").unlink()
+    return index
 
 
 def _npz_bytes(label: Label) -> bytes:

@@ -278,6 +278,7 @@ def _export_qonnx(model, path: Path, height: int, width: int) -> None:
     from ..core.errors import require
 
     require("onnxoptimizer", "qat")
+    import onnx
     from brevitas.export import export_qonnx
 
     model = model.cpu().eval()
@@ -287,10 +288,47 @@ def _export_qonnx(model, path: Path, height: int, width: int) -> None:
     os.close(fd)
     try:
         export_qonnx(model, torch.zeros(1, 1, height, width), tmp, dynamo=False)
-        write_bytes_atomic(path, Path(tmp).read_bytes())
+        write_bytes_atomic(path, _dpu_rounding_in_qonnx(onnx.load(tmp)).SerializeToString())
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _dpu_rounding_in_qonnx(proto):
+    """QONNX Quant nodes that round as the trained model does (Brevitas writes "ROUND", ties to even, for all).
+
+    A weight or bias quantiser (its input an initializer) rounds std::round, QONNX's "HALF_UP" (half away from
+    zero). An activation rounds floor(x / s + 0.5), which no QONNX mode is: it becomes Quant(x + s / 2) with
+    "FLOOR", exact for every x (clipping comes after the rounding in both).
+    """
+    import numpy as np
+    from onnx import helper, numpy_helper
+
+    graph = proto.graph
+    initializers = {i.name for i in graph.initializer}
+    constants = {n.output[0]: n for n in graph.node if n.op_type == "Constant"}
+    values = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    values.update({name: numpy_helper.to_array(n.attribute[0].t) for name, n in constants.items()})
+    nodes = []
+    for node in graph.node:
+        if node.op_type != "Quant":
+            nodes.append(node)
+            continue
+        mode = next(a for a in node.attribute if a.name == "rounding_mode")
+        source = node.input[0]
+        if source in initializers or source in constants:
+            mode.s = b"HALF_UP"
+        else:
+            half = f"{node.name or source}_dpu_half"
+            scale = values[node.input[1]].astype(np.float32)
+            graph.initializer.append(numpy_helper.from_array((scale / 2).astype(np.float32), half))
+            nodes.append(helper.make_node("Add", [source, half], [f"{half}_out"], name=f"{half}_add"))
+            node.input[0] = f"{half}_out"
+            mode.s = b"FLOOR"
+        nodes.append(node)
+    del graph.node[:]
+    graph.node.extend(nodes)
+    return proto
 
 
 def vitis_handoff(model, out_dir: Path) -> Path:

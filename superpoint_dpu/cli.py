@@ -509,8 +509,10 @@ def cmd_labels(args) -> int:
 
 
 def cmd_qat(args) -> int:
-    from .quantize.labels import load_labels, make_labels
-    from .quantize.qat import QatConfig, format_result, train
+    """QAT on one process, or on each rank torchrun starts (`torchrun --nproc-per-node N -m superpoint_dpu qat ...`):
+    the labels are made in parallel across the ranks, rank 0 writes the checkpoints, reports and exports."""
+    from .quantize.labels import load_labels, make_labels, merge_label_parts
+    from .quantize.qat import QatConfig, distributed, format_result, train
     from .quantize.qat_export import export_qat, format_export
 
     config = QatConfig(
@@ -518,21 +520,36 @@ def cmd_qat(args) -> int:
         steps=args.steps,
         batch=args.batch,
         size=args.size,
+        image_size=args.image_size,
         lr=args.lr,
         lr_schedule=args.lr_schedule,
+        objective=args.objective,
         distill=args.distill,
         seed=args.seed,
         device=args.device,
     )
-    data = _training_images(args, args.size)
-    labels_dir = args.labels or args.out / "labels"
-    make_labels(data.images, data.paths, labels_dir, _adaptation(args), weights=args.weights, device=args.device)
-    labels = load_labels(labels_dir, data.paths, args.size)
-    result = train(data.images, labels, args.out, config, weights=args.weights, init=args.init)
-    print(format_result(result))
-    if args.export_size is not None:
-        report = export_qat(result.checkpoint, args.out / "export", *args.export_size, weights=args.weights)
-        print(format_export(report))
+    ranks = distributed.ranks_from_env()
+    distributed.init(ranks, args.device)
+    try:
+        data = _training_images(args, config.image_size)
+        labels = None
+        if config.objective == "labels":
+            labels_dir = args.labels or args.out / "labels"
+            part = (ranks.rank, ranks.world)
+            make_labels(data.images, data.paths, labels_dir, _adaptation(args), args.weights, args.device, part=part)
+            distributed.barrier(ranks)
+            if ranks.distributed and ranks.main:
+                merge_label_parts(labels_dir, ranks.world)
+            distributed.barrier(ranks)
+            labels = load_labels(labels_dir, data.paths, config.image_size)
+        result = train(data.images, labels, args.out, config, weights=args.weights, init=args.init)
+        if ranks.main:
+            print(format_result(result) + (f"\n{ranks.world} ranks" if ranks.distributed else ""))
+            if args.export_size is not None:
+                report = export_qat(result.checkpoint, args.out / "export", *args.export_size, weights=args.weights)
+                print(format_export(report))
+    finally:
+        distributed.finish(ranks)
     return 0
 
 
@@ -781,6 +798,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", type=Path, help="start from this QAT checkpoint (e.g. INT4 for INT3 and 4-2-4)")
     p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, labels/, export/")
     p.add_argument("--labels", type=Path, help="label folder (default OUT/labels, made if missing)")
+    p.add_argument(
+        "--image-size",
+        type=_size,
+        help="load the images at HxW and train on random --size crops of them (the scale the model runs at, "
+        "e.g. 480x640); default: the images at --size",
+    )
     p.add_argument("--steps", type=int_at_least(0), default=200, help="optimiser steps")
     p.add_argument("--batch", type=int_at_least(1), default=2, help="image pairs per step (default 2)")
     p.add_argument("--lr", type=float, default=1e-4, help="learning rate of the weights (Adam)")
@@ -790,7 +813,16 @@ def build_parser() -> argparse.ArgumentParser:
         default="constant",
         help="constant (default), or cosine: anneal both learning rates to 0 over the run",
     )
-    p.add_argument("--distill", type=float, default=1.0, help="weight of the distillation to FP32 (default 1; 0: off)")
+    p.add_argument(
+        "--objective",
+        choices=("fidelity", "labels"),
+        default="labels",
+        help="fidelity: match the FP32 model's heads, no labels; labels: SuperPoint's losses on "
+        "homographic-adaptation labels plus --distill (default labels)",
+    )
+    p.add_argument(
+        "--distill", type=float, default=1.0, help="labels objective: weight of the distillation to FP32 (default 1)"
+    )
     p.add_argument(
         "--export-size", type=_size, default=(480, 640), help="export the trained model at HxW (default 480x640)"
     )

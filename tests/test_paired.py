@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from superpoint_dpu.core.errors import ConfigError
-from superpoint_dpu.evaluation.paired import compare, parse_bar, verdict
+from superpoint_dpu.evaluation.paired import compare, mean_interval, parse_bar, verdict
 
 
 def _rows(values_a, values_b, per_sequence=1, key="precision@3px"):
@@ -151,3 +151,14 @@ def test_the_evaluation_end_to_end_on_three_images(tmp_path, int8_model, weights
     assert "int8 ps vs torch ps: prec@3" in out and "(95 %, 6 sequences, 12 pairs)" in out
     verdicts = {d["metric"]: d["verdict"] for d in json.loads((tmp_path / "cmp.json").read_text())}
     assert set(verdicts) == {"prec@3", "H@3", "matches"} and verdicts["prec@3"] in ("within", "outside", "undecided")
+
+
+def test_mean_interval_brackets_the_mean_and_narrows_with_more_images():
+    rng = np.random.default_rng(3)
+    few, many = rng.uniform(0.6, 1.0, 10), rng.uniform(0.6, 1.0, 400)
+    for values in (few, many):
+        low, high = mean_interval(values)
+        assert low < values.mean() < high
+    assert np.subtract(*mean_interval(many)[::-1]) < np.subtract(*mean_interval(few)[::-1]) / 3
+    assert mean_interval([0.8, 0.8, 0.8]) == pytest.approx((0.8, 0.8))
+    assert all(np.isnan(mean_interval([0.5])))

@@ -175,6 +175,64 @@ def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, pla
     assert losses[-1] < 0.8 * losses[0], losses
 
 
+def test_heatmap_fidelity_weighs_the_pixels_a_detection_can_see():
+    """Zero for equal heads; a pixel moved around the threshold counts, one moved far below the floor does not."""
+    from superpoint_dpu.quantize.qat.losses import heatmap_fidelity
+
+    teacher = torch.full((1, 65, 2, 2), -10.0)
+    teacher[:, 64] = 5.0  # every cell: the dustbin wins, pixels near p = 3e-7
+    teacher[0, 10, 0, 0] = 2.0  # one pixel of one cell near p = 0.05, above the threshold 0.015
+    assert float(heatmap_fidelity(teacher.clone(), teacher)) == 0.0
+    far = teacher.clone()
+    far[0, 20, 1, 1] = -6.0  # still far below threshold / 4 after the move: no detection can see it
+    assert float(heatmap_fidelity(far, teacher)) == 0.0
+    lowered = teacher.clone()
+    lowered[0, 10, 0, 0] = 0.0  # p drops from 0.05 to 0.007: the point would be lost
+    raised = teacher.clone()
+    raised[0, 30, 1, 0] = 2.0  # a new point where the teacher has none
+    assert float(heatmap_fidelity(lowered, teacher)) > 0.0 and float(heatmap_fidelity(raised, teacher)) > 0.0
+
+
+def test_fidelity_objective_trains_without_labels_and_reduces_its_loss(float_model, images, tmp_path, weights_path):
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
+    config = qat.QatConfig(size=SIZE, fix_point_lr=0.0, objective="fidelity")
+    batch = qat.make_batch(images.images, None, [0, 1], np.random.default_rng(0), AdaptationConfig(**config.warp))
+    assert "target" not in batch and batch["warped"].shape == (2, *SIZE)
+    optimizer = qat.training._optimizer(model, config)
+    losses = []
+    for _ in range(6):
+        terms = qat.qat_losses(model, float_model, batch, config, torch.device("cpu"))
+        assert set(terms) == {"kl", "cosine", "heatmap", "total"}
+        optimizer.zero_grad()
+        terms["total"].backward()
+        optimizer.step()
+        model.enforce_dpu_limits()
+        losses.append(float(terms["total"].detach()))
+    assert losses[-1] < 0.8 * losses[0], losses
+    config = qat.QatConfig(steps=1, batch=1, size=SIZE, calibration_images=1, objective="fidelity")
+    result = qat.train(images.images, None, tmp_path, config, weights=weights_path, progress=False)
+    assert result.steps == 1 and set(result.losses[0]) == {"kl", "cosine", "heatmap", "total"}
+    with pytest.raises(ConfigError, match="no labels"):
+        qat.train(images.images, None, tmp_path / "b", qat.QatConfig(size=SIZE), weights=weights_path, progress=False)
+    with pytest.raises(ConfigError, match="objective must be one of"):
+        qat.QatConfig(objective="distill")
+
+
+def test_crops_keep_the_cell_grid_and_shift_the_labels(images, plain_labels):
+    """A 32x32 crop of a 48x64 image sits at a multiple of 8 and its targets are the label points inside it."""
+    warp = AdaptationConfig(scale=0.0, rotation_deg=0.0, perspective=0.0, translation=0.0)  # H = identity
+    rngs = [np.random.default_rng(k) for k in range(len(images.images))]
+    batch = qat.make_batch(images.images, plain_labels, range(len(images.images)), rngs, warp, crop=(32, 32))
+    for k, (crop, label) in enumerate(zip(batch["image"], plain_labels)):
+        windows = [(y, x) for y in range(0, 17, 8) for x in range(0, 33, 8)]
+        y0, x0 = next((y, x) for y, x in windows if np.array_equal(images.images[k][y : y + 32, x : x + 32], crop))
+        inside = np.all((label.keypoints >= [x0, y0]) & (label.keypoints < [x0 + 32, y0 + 32]), axis=1)
+        expected = qat.losses.cell_targets(label.keypoints[inside] - [x0, y0], label.scores[inside], 32, 32)
+        assert np.array_equal(batch["target"][k], expected)
+    with pytest.raises(ConfigError, match="at least the training size"):
+        qat.QatConfig(size=(64, 64), image_size=(48, 64))
+
+
 def test_training_is_resumable_and_checkpointed(trained):
     checkpoint, result = trained
     payload = qat.read_checkpoint(checkpoint)
@@ -238,6 +296,30 @@ def test_low_bit_variant_exports_qdq_and_qonnx(float_model, images, tmp_path, we
     expected = _codes(semi[0].permute(1, 2, 0).numpy(), model.fix_points()["semi"])
     assert expected.min() >= -8 and expected.max() <= 7
     assert np.abs(expected - got["semi"][0]).max() <= 1
+    _check_in_qonnx(report.qonnx_model, model, image)
+
+
+def _check_in_qonnx(path, model, image):
+    """The QONNX file loads in qonnx and its executor gives the Brevitas model's outputs exactly: the export
+    rewrites Brevitas' "ROUND" (ties to even) into the trained rounding (qat_export._dpu_rounding_in_qonnx); with
+    "ROUND" half of the semi values here were 1-4 steps off."""
+    pytest.importorskip("qonnx")
+    from qonnx.core.modelwrapper import ModelWrapper
+    from qonnx.core.onnx_exec import execute_onnx
+    from qonnx.util.cleanup import cleanup_model
+
+    wrapper = cleanup_model(ModelWrapper(str(path)))  # shapes inferred, constants folded: what FINN starts from
+    graph = wrapper.graph
+    with torch.no_grad():
+        semi, desc = model.eval()(torch.from_numpy(image)[None, None])
+    out = execute_onnx(wrapper, {graph.input[0].name: image[None, None].astype(np.float32)})
+    got = [out[o.name] for o in graph.output]
+    fix = model.fix_points()
+    for name, value, reference in zip(("semi", "desc"), got, (semi, desc)):
+        step = 2.0 ** -fix[name]
+        steps = np.abs(value - reference.numpy()) / step
+        assert value.shape == tuple(reference.shape), name
+        assert steps.max() == 0, (name, steps.max(), np.mean(steps > 0))
 
 
 def test_labels_are_consistent_under_a_known_warp(float_model, tmp_path):
@@ -331,3 +413,7 @@ def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
     model = tmp_path / "run" / "export" / "superpoint_qat_int8_48x64.onnx"
     assert EmulationBackend(model).outputs["desc"].shape == (1, 6, 8, 256)
     assert (tmp_path / "run" / "export" / "superpoint_qat_int8_48x64_fp32.onnx").is_file()
+    fidelity = ["qat", *common, "--objective", "fidelity", "--out", str(tmp_path / "fid"), "--steps", "1"]
+    assert main([*fidelity, "--batch", "1", "--export-size", "48x64"]) == 0
+    assert not (tmp_path / "fid" / "labels").exists()  # the fidelity objective needs no labels
+    assert EmulationBackend(tmp_path / "fid" / "export" / "superpoint_qat_int8_48x64.onnx").layers

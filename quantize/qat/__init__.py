@@ -22,6 +22,7 @@ the shift limits), ``init`` (from the float model), ``losses`` (batches and loss
 ``training``. The names below are the package's API; every module imports only numpy at import.
 """
 
+from . import distributed
 from .bits import VARIANTS, BitSpec, parse_bits
 from .checkpoints import CHECKPOINT_KIND, load_qat_model, read_checkpoint, save_checkpoint
 from .config import QatConfig, QatResult
@@ -32,6 +33,7 @@ from .model_layout import ALL_CONVS, HEAD_OUTPUT
 from .training import format_result, lr_factor, train
 
 __all__ = [
+    "distributed",
     "VARIANTS",
     "BitSpec",
     "parse_bits",

@@ -1,12 +1,15 @@
 """What and how to train (``QatConfig``), and what a run gives (``QatResult``)."""
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 from ...core.errors import ConfigError
 from .bits import parse_bits
 
 LR_SCHEDULES = ("constant", "cosine")
+# "fidelity": match the float model's outputs (no labels); "labels": SuperPoint's losses on homographic-adaptation
+# labels plus ``distill`` times the distillation (docs/QAT.md compares them).
+OBJECTIVES = ("fidelity", "labels")
 
 
 @dataclass
@@ -16,11 +19,14 @@ class QatConfig:
     bits: str = "8"
     steps: int = 200
     batch: int = 2
-    size: Tuple[int, int] = (240, 320)
+    size: Tuple[int, int] = (240, 320)  # what trains: the whole image, or a crop of an ``image_size`` image
+    image_size: Optional[Tuple[int, int]] = None  # the size the images are loaded at (None: ``size``)
     lr: float = 1e-4
     fix_point_lr: float = 5e-3
     lr_schedule: str = "constant"
-    distill: float = 1.0  # re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
+    objective: str = "labels"
+    distill: float = 1.0  # "labels" only; re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
+    heatmap_weight: float = 1.0  # "fidelity" only: weight of the log-heatmap term around the threshold
     descriptor_weight: float = 1.0
     positive_margin: float = 1.0
     negative_margin: float = 0.2
@@ -37,10 +43,17 @@ class QatConfig:
         self.size = tuple(int(v) for v in self.size)
         if self.size[0] % 8 or self.size[1] % 8 or min(self.size) < 32:
             raise ConfigError(f"the training size must be multiples of 8 and at least 32x32, got {self.size}")
+        self.image_size = tuple(int(v) for v in (self.image_size or self.size))
+        if self.image_size[0] % 8 or self.image_size[1] % 8 or any(a < b for a, b in zip(self.image_size, self.size)):
+            raise ConfigError(
+                f"the image size {self.image_size} must be multiples of 8 and at least the training size {self.size}"
+            )
         if self.steps < 0 or self.batch < 1:
             raise ConfigError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.objective not in OBJECTIVES:
+            raise ConfigError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
 

@@ -1,10 +1,16 @@
-"""Training batches and the losses: cell cross-entropy on an image and its warp, the descriptor hinge over the
-warped pair, and distillation to the float model."""
+"""Training batches and the losses of the two objectives.
+
+"labels": cell cross-entropy on an image and its warp against homographic-adaptation labels, the descriptor hinge
+over the warped pair, and distillation to the float model. "fidelity": the float model is the target, and what
+decides a keypoint is weighted most: the 65-way KL per cell, the log-heatmap around the detection threshold (where a
+point flips in or out, or loses its NMS contest to a neighbour), and the descriptor cosine.
+"""
 
 from typing import Dict, Sequence
 
 import numpy as np
 
+from ...core.contract import DEFAULT_THRESHOLD
 from .config import QatConfig
 
 
@@ -21,34 +27,49 @@ def cell_targets(keypoints: np.ndarray, scores: np.ndarray, height: int, width: 
     return target
 
 
-def make_batch(images: np.ndarray, labels, indices: Sequence[int], rng: np.random.Generator, warp_config):
-    """Image, warp, their 65-way targets, the warp's valid cells and H for each index (numpy)."""
+def make_batch(images: np.ndarray, labels, indices: Sequence[int], rng, warp_config, crop=None):
+    """Image, warp, their 65-way targets, the warp's valid cells and H for each index (numpy).
+
+    ``rng``: one generator for all the warps, or one per index (training keys each image's warp by its step and
+    slot, quantize/qat/distributed.py). With ``labels`` None (the "fidelity" objective) the targets are left out.
+    ``crop`` (H, W): a random window of each image, at a multiple of 8 so that the 8x8 cells stay where they are in
+    the whole image: the network sees the content at the scale it runs at.
+    """
     import cv2
 
     from ...core.geometry import warp_points
     from ..labels import random_homography
 
-    height, width = images.shape[1:]
+    full_h, full_w = images.shape[1:]
+    height, width = crop or (full_h, full_w)
     ones = np.ones((height, width), np.float32)
     out = {"image": [], "warped": [], "target": [], "target_warped": [], "valid": [], "h": []}
-    for i in indices:
-        h = random_homography(rng, height, width, warp_config)
-        label = labels[i]
-        warped = cv2.warpPerspective(images[i], h, (width, height), flags=cv2.INTER_LINEAR)
+    rngs = [rng] * len(indices) if isinstance(rng, np.random.Generator) else list(rng)
+    for i, r in zip(indices, rngs):
+        y0 = 8 * int(r.integers(0, (full_h - height) // 8 + 1)) if height < full_h else 0
+        x0 = 8 * int(r.integers(0, (full_w - width) // 8 + 1)) if width < full_w else 0
+        image = images[i][y0 : y0 + height, x0 : x0 + width]
+        h = random_homography(r, height, width, warp_config)
+        warped = cv2.warpPerspective(image, h, (width, height), flags=cv2.INTER_LINEAR)
         valid = cv2.erode(
             cv2.warpPerspective(ones, h, (width, height), flags=cv2.INTER_NEAREST), np.ones((7, 7), np.uint8)
         )
         cells = valid.reshape(height // 8, 8, width // 8, 8).mean(axis=(1, 3)) > 0.99
-        moved = warp_points(label.keypoints, h) if len(label.keypoints) else np.zeros((0, 2))
-        inside = np.all(np.isfinite(moved), axis=1)
-        moved, scores = moved[inside], label.scores[inside]
-        out["image"].append(images[i])
+        out["image"].append(image)
         out["warped"].append(warped)
-        out["target"].append(cell_targets(label.keypoints, label.scores, height, width))
-        out["target_warped"].append(np.where(cells, cell_targets(moved, scores, height, width), -100))
         out["valid"].append(cells)
         out["h"].append(h)
-    return {k: np.stack(v) for k, v in out.items()}
+        if labels is None:
+            continue
+        points = labels[i].keypoints - np.array([x0, y0], dtype=np.float64)
+        kept = np.all((points >= 0) & (points < [width, height]), axis=1) if len(points) else np.zeros(0, bool)
+        points, scores = points[kept], labels[i].scores[kept]
+        moved = warp_points(points, h) if len(points) else np.zeros((0, 2))
+        inside = np.all(np.isfinite(moved), axis=1)
+        out["target"].append(cell_targets(points, scores, height, width))
+        moved, scores = moved[inside], scores[inside]
+        out["target_warped"].append(np.where(cells, cell_targets(moved, scores, height, width), -100))
+    return {k: np.stack(v) for k, v in out.items() if v}
 
 
 def descriptor_hinge(desc, desc_warped, h, valid, positive_margin: float, negative_margin: float):
@@ -96,16 +117,62 @@ def distillation(semi, desc, semi_t, desc_t):
     return kl, cos
 
 
+def heatmap_fidelity(semi, semi_t, threshold: float = DEFAULT_THRESHOLD):
+    """Mean squared log-probability error of the 64 pixel classes, both floored at ``threshold`` / 4, over the cells
+    where either model has a pixel above that floor.
+
+    The floor leaves out what no detection can see (a pixel far below the threshold may move freely); above it, an
+    error in log p is what moves a point across the threshold or past its neighbour in the NMS.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    floor = float(np.log(threshold / 4))
+    student = F.log_softmax(semi, dim=1)[:, :64].clamp(min=floor)
+    teacher = F.log_softmax(semi_t, dim=1)[:, :64].clamp(min=floor)
+    active = (torch.maximum(student.detach(), teacher).amax(1) > floor)[:, None].expand_as(student)
+    return per_image_mean((student - teacher) ** 2, active)
+
+
+def per_image_mean(values, mask):
+    """The mean over the images of each image's mean of ``values`` where ``mask`` holds (0 for an image without).
+
+    Each image counts once whatever its number of valid entries, so the mean over a global batch is the mean of
+    its shards' means: what DistributedDataParallel's averaged gradients optimise.
+    """
+    mask = mask.to(values.dtype)
+    count = mask.flatten(1).sum(1)
+    total = (values * mask).flatten(1).sum(1)
+    return (total / count.clamp(min=1)).mean()
+
+
+def fidelity_losses(model, teacher, x, config: QatConfig) -> Dict[str, "object"]:
+    """The "fidelity" objective: KL per cell, the log-heatmap term, the descriptor cosine (torch scalars)."""
+    import torch
+
+    semi, desc = model(x)
+    with torch.no_grad():
+        semi_t, desc_t = teacher(x)
+    terms = {}
+    terms["kl"], terms["cosine"] = distillation(semi, desc, semi_t, desc_t)
+    terms["heatmap"] = heatmap_fidelity(semi, semi_t)
+    terms["total"] = terms["kl"] + config.heatmap_weight * terms["heatmap"] + terms["cosine"]
+    return terms
+
+
 def qat_losses(model, teacher, batch, config: QatConfig, device) -> Dict[str, "object"]:
     """The loss terms of one batch (torch scalars) and their weighted sum under "total"."""
     import torch
     import torch.nn.functional as F
 
     x = torch.from_numpy(np.concatenate([batch["image"], batch["warped"]]).astype(np.float32))[:, None].to(device)
+    if config.objective == "fidelity":
+        return fidelity_losses(model, teacher, x, config)
     semi, desc = model(x)
     b = len(batch["image"])
     target = torch.from_numpy(np.concatenate([batch["target"], batch["target_warped"]])).to(device)
-    terms = {"detector": F.cross_entropy(semi, target, ignore_index=-100)}
+    cells = F.cross_entropy(semi, target.clamp(min=0), reduction="none")
+    terms = {"detector": per_image_mean(cells, target >= 0)}
     terms["descriptor"] = descriptor_hinge(
         desc[:b], desc[b:], batch["h"], batch["valid"], config.positive_margin, config.negative_margin
     )

@@ -1,5 +1,5 @@
 """The training loop (``train``): resumable, checkpointed every ``checkpoint_every`` steps, shift limits enforced after
-every optimiser step."""
+every optimiser step; on one process or on the ranks torchrun starts (quantize/qat/distributed.py)."""
 
 import math
 import time
@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ...core.errors import ConfigError
+from . import distributed
 from .bits import parse_bits
 from .checkpoints import _same_run, load_qat_model, read_checkpoint, save_checkpoint
 from .config import QatConfig, QatResult
@@ -48,7 +49,8 @@ def _optimizer(model, config: QatConfig):
 def train(
     images: np.ndarray, labels, out_dir, config: QatConfig = QatConfig(), weights=None, init=None, progress: bool = True
 ) -> QatResult:
-    """QAT on preprocessed ``images`` [N, H, W] with their ``labels`` (quantize/labels.Label list).
+    """QAT on preprocessed ``images`` [N, H, W] with their ``labels`` (quantize/labels.Label list; the
+    "fidelity" objective needs none and ignores them).
 
     Starts from the float ``weights`` (default weights) or from the QAT checkpoint ``init`` (its
     float weights; fix points recalibrated for ``config.bits``); resumes from OUT/checkpoint.pt when
@@ -63,16 +65,22 @@ def train(
 
     if len(images) == 0:
         raise ConfigError("QAT needs at least one training image")
-    if len(labels) != len(images):
-        raise ConfigError(f"{len(images)} images but {len(labels)} labels; make the labels for these images")
-    if tuple(images.shape[1:]) != tuple(config.size):
+    if config.objective == "fidelity":
+        labels = None
+    elif labels is None or len(labels) != len(images):
+        count = "no" if labels is None else len(labels)
+        raise ConfigError(f"{len(images)} images but {count} labels; make the labels for these images")
+    if tuple(images.shape[1:]) != tuple(config.image_size):
         raise ConfigError(
             f"the training images are {images.shape[1]}x{images.shape[2]}, the config says "
-            f"{config.size[0]}x{config.size[1]}"
+            f"{config.image_size[0]}x{config.image_size[1]}"
         )
-    device = torch.device(config.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
+    if config.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was asked for but PyTorch sees no CUDA GPU; use --device cpu")
+    ranks = distributed.ranks_from_env()
+    if config.batch % ranks.world:
+        raise ConfigError(f"--batch {config.batch} does not divide among {ranks.world} ranks; make it a multiple")
+    device = torch.device(distributed.init(ranks, config.device))
     torch.manual_seed(config.seed)
     out_dir = Path(out_dir)
     checkpoint = out_dir / "checkpoint.pt"
@@ -87,7 +95,6 @@ def train(
     if resume is not None and _same_run(resume["state"].get("config", {}), state["config"]):
         model, payload = load_qat_model(checkpoint)
         start, history = payload["step"], payload["state"].get("history", [])
-        rng.bit_generator.state = payload["state"]["rng"]
     else:
         if init is not None:
             source, _ = load_qat_model(init, spec)
@@ -97,6 +104,11 @@ def train(
         model = qat_from_float(float_form, spec, calib)
         payload = None
     model = model.to(device).train()
+    net = model
+    if ranks.distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = _optimizer(model, config)
     if payload is not None and "optimizer" in payload:
         optimizer.load_state_dict(payload["optimizer"])
@@ -106,31 +118,30 @@ def train(
         range(start, config.steps),
         desc=f"QAT int{spec.text}",
         unit="step",
-        disable=not progress,
+        disable=not progress or not ranks.main,
         initial=start,
         total=config.steps,
     )
     for step in bar:
-        indices = rng.choice(len(images), size=config.batch, replace=len(images) < config.batch)
-        batch = make_batch(images, labels, indices, rng, warp)
-        terms = qat_losses(model, teacher, batch, config, device)
+        indices = distributed.shard(len(images), config.batch, step, config.seed, ranks)
+        rngs = [distributed.warp_rng(config.seed, step, slot) for slot in distributed.slots(config.batch, ranks)]
+        batch = make_batch(images, labels, indices, rngs, warp, crop=config.size)
+        terms = qat_losses(net, teacher, batch, config, device)
         optimizer.zero_grad()
         terms["total"].backward()
         factor = _set_lr(optimizer, config, step)
         optimizer.step()
         moves += model.enforce_dpu_limits()
-        row = {k: float(v.detach()) for k, v in terms.items()}
+        distributed.check_in_sync(model, ranks)
+        row = {k: float(distributed.mean_over_ranks(v.detach(), ranks)) for k, v in terms.items()}
         history.append(row)
         bar.set_postfix({**{k: f"{v:.3f}" for k, v in row.items()}, "lr": f"{config.lr * factor:.1e}"})
         done = step + 1
-        if done % config.checkpoint_every == 0 or done == config.steps:
-            save_checkpoint(
-                checkpoint, model, optimizer, done, {**state, "history": history, "rng": rng.bit_generator.state}
-            )
-    if start >= config.steps:
-        save_checkpoint(
-            checkpoint, model, optimizer, config.steps, {**state, "history": history, "rng": rng.bit_generator.state}
-        )
+        if ranks.main and (done % config.checkpoint_every == 0 or done == config.steps):
+            save_checkpoint(checkpoint, model, optimizer, done, {**state, "history": history})
+    if ranks.main and start >= config.steps:
+        save_checkpoint(checkpoint, model, optimizer, config.steps, {**state, "history": history})
+    distributed.barrier(ranks)
     return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), moves)
 
 
