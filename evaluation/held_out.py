@@ -33,6 +33,8 @@ LABELS = {
     "qat4": "QAT INT4, distillation 4",
     "qatfid": "QAT INT8, fidelity, 200 steps on whole 240x320 images (exploratory)",
     "qatfidc": "QAT INT8, fidelity, 400 steps on 240x320 crops at 480x640",
+    "int4f120": "QAT INT4, fidelity, 120 steps on crops",
+    "int4f300": "QAT INT4, fidelity, 300 steps on crops",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),
