@@ -163,16 +163,22 @@ def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, pla
     batch = qat.make_batch(
         images.images, plain_labels, [0, 1], np.random.default_rng(0), AdaptationConfig(**config.warp)
     )
+    losses, _ = _steps_on_one_batch(model, float_model, batch, config)
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def _steps_on_one_batch(model, teacher, batch, config, steps: int = 6):
+    """``steps`` optimiser steps on the same batch: the total loss of each, and the last step's term names."""
     optimizer = qat.training._optimizer(model, config)
     losses = []
-    for _ in range(6):
-        terms = qat.qat_losses(model, float_model, batch, config, torch.device("cpu"))
+    for _ in range(steps):
+        terms = qat.qat_losses(model, teacher, batch, config, torch.device("cpu"))
         optimizer.zero_grad()
         terms["total"].backward()
         optimizer.step()
         model.enforce_dpu_limits()
         losses.append(float(terms["total"].detach()))
-    assert losses[-1] < 0.8 * losses[0], losses
+    return losses, set(terms)
 
 
 def test_heatmap_fidelity_weighs_the_pixels_a_detection_can_see():
@@ -198,16 +204,8 @@ def test_fidelity_objective_trains_without_labels_and_reduces_its_loss(float_mod
     config = qat.QatConfig(size=SIZE, fix_point_lr=0.0, objective="fidelity")
     batch = qat.make_batch(images.images, None, [0, 1], np.random.default_rng(0), AdaptationConfig(**config.warp))
     assert "target" not in batch and batch["warped"].shape == (2, *SIZE)
-    optimizer = qat.training._optimizer(model, config)
-    losses = []
-    for _ in range(6):
-        terms = qat.qat_losses(model, float_model, batch, config, torch.device("cpu"))
-        assert set(terms) == {"kl", "cosine", "heatmap", "total"}
-        optimizer.zero_grad()
-        terms["total"].backward()
-        optimizer.step()
-        model.enforce_dpu_limits()
-        losses.append(float(terms["total"].detach()))
+    losses, names = _steps_on_one_batch(model, float_model, batch, config)
+    assert names == {"kl", "cosine", "heatmap", "total"}
     assert losses[-1] < 0.8 * losses[0], losses
     config = qat.QatConfig(steps=1, batch=1, size=SIZE, calibration_images=1, objective="fidelity")
     result = qat.train(images.images, None, tmp_path, config, weights=weights_path, progress=False)
