@@ -15,8 +15,11 @@ QuantizeLinear`` becomes one integer convolution whose int32 accumulator is exac
   the ReLU (or the int8 saturation at -128); a ReLU output is clipped to 127 after. The exhaustive check is
   ``tests/test_integer_emulation.py``; the same probe (``kernels()``) runs on every machine before the fast path is
   used, and without it every layer takes the exact path.
-- **exact path** for any other layer (s outside [0, 14], or a bias finer than the accumulator): ``ConvInteger`` (int32)
-  and the requantisation in float64, which holds every int32 and every bias exactly.
+  A bias finer than the accumulator (``fb > fx + fw``, the rule in low-bit models: an 8-bit bias on a 4-bit weight
+  grid) is aligned by scaling the weights by ``2**(fb - fx - fw)`` and the shift with them, where the scaled weights
+  still fit int8: the accumulator and the bias are then the DPU's, times the same power of two.
+- **exact path** for any other layer (s outside [0, 14], or a fine bias whose weights cannot be scaled):
+  ``ConvInteger`` (int32) and the requantisation in float64, which holds every int32 and every bias exactly.
 
 Max-pool runs on the codes (the offset keeps their order). The graph's outputs are uint8 with their zero point.
 """
@@ -235,7 +238,14 @@ def _convolution(g: _Graph, node, codes_of, zero, nodes, const, weights: str) ->
     out_zero = RELU_ZERO if relu else SIGNED_ZERO
     base = out + "_int"
     x_zero = const(base + "_xz", np.uint8(zero[codes]))
-    fast = weights != "exact" and shift in FAST_SHIFTS and bias_shift >= 0
+    lift = max(-bias_shift, 0)  # a bias finer than the accumulator: scale the weights by 2**lift, if they fit
+    lifted = weight.astype(np.int64) << lift
+    fits = lifted.min(initial=0) >= -128 and lifted.max(initial=0) <= 127
+    fast = weights != "exact" and fits and shift + lift in FAST_SHIFTS
+    if fast and lift:
+        weight, shift_used, bias_shift = lifted.astype(np.int8), shift + lift, 0
+    else:
+        shift_used = shift
     if fast and weights == "s8":
         w_name, w_zero = const(base + "_w", weight), const(base + "_wz", np.int8(0))
     else:
@@ -244,11 +254,11 @@ def _convolution(g: _Graph, node, codes_of, zero, nodes, const, weights: str) ->
     if fast:
         acc_bias = bias << bias_shift
         if not relu:
-            acc_bias = acc_bias + (128 << shift)
+            acc_bias = acc_bias + (128 << shift_used)
         if np.abs(acc_bias).max(initial=0) >= 2**31:
             raise ModelError(f"{name}: the aligned bias does not fit int32")
-        scale = np.float32(2.0**-shift)
-        if shift > 0:
+        scale = np.float32(2.0**-shift_used)
+        if shift_used > 0:
             scale = np.nextafter(scale, np.float32(np.inf))
         one = const(base + "_one", np.float32(1.0))
         inputs = [codes, one, x_zero, w_name, const(base + "_ws", scale), w_zero, one, const(base + "_yz", np.uint8(0))]

@@ -508,10 +508,48 @@ def cmd_labels(args) -> int:
     return 0
 
 
+def _labels_of(args, data, size, ranks):
+    """The labels of ``data`` from --labels (default OUT/labels), made first where missing, in parallel over the
+    ranks torchrun started."""
+    from .quantize.labels import load_labels, make_labels, merge_label_parts
+    from .quantize.qat import distributed
+
+    labels_dir = args.labels or args.out / "labels"
+    part = (ranks.rank, ranks.world)
+    make_labels(data.images, data.paths, labels_dir, _adaptation(args), args.weights, args.device, part=part)
+    distributed.barrier(ranks)
+    if ranks.distributed and ranks.main:
+        merge_label_parts(labels_dir, ranks.world)
+    distributed.barrier(ranks)
+    return load_labels(labels_dir, data.paths, size)
+
+
+def cmd_finetune(args) -> int:
+    """FP32 fine-tuning on labels of the training images: weights OUT/superpoint_finetuned.pth, OUT/model_card.json."""
+    from .quantize.finetune import CARD_NAME, finetune, format_finetune
+    from .quantize.qat import QatConfig, distributed
+
+    config = QatConfig(
+        steps=args.steps,
+        batch=args.batch,
+        size=args.size,
+        image_size=args.image_size,
+        lr=args.lr,
+        lr_schedule=args.lr_schedule,
+        distill=args.distill,
+        seed=args.seed,
+        device=args.device,
+    )
+    data = _training_images(args, config.image_size)
+    labels = _labels_of(args, data, config.image_size, distributed.ranks_from_env())
+    result = finetune(data.images, labels, args.out, config, weights=args.weights, sources=args.images)
+    print(format_finetune(result, args.out / CARD_NAME))
+    return 0
+
+
 def cmd_qat(args) -> int:
     """QAT on one process, or on each rank torchrun starts (`torchrun --nproc-per-node N -m superpoint_dpu qat ...`):
     the labels are made in parallel across the ranks, rank 0 writes the checkpoints, reports and exports."""
-    from .quantize.labels import load_labels, make_labels, merge_label_parts
     from .quantize.qat import QatConfig, distributed, format_result, train
     from .quantize.qat_export import export_qat, format_export
 
@@ -525,6 +563,7 @@ def cmd_qat(args) -> int:
         lr_schedule=args.lr_schedule,
         objective=args.objective,
         distill=args.distill,
+        count_weight=args.count_weight,
         seed=args.seed,
         device=args.device,
     )
@@ -532,16 +571,7 @@ def cmd_qat(args) -> int:
     distributed.init(ranks, args.device)
     try:
         data = _training_images(args, config.image_size)
-        labels = None
-        if config.objective == "labels":
-            labels_dir = args.labels or args.out / "labels"
-            part = (ranks.rank, ranks.world)
-            make_labels(data.images, data.paths, labels_dir, _adaptation(args), args.weights, args.device, part=part)
-            distributed.barrier(ranks)
-            if ranks.distributed and ranks.main:
-                merge_label_parts(labels_dir, ranks.world)
-            distributed.barrier(ranks)
-            labels = load_labels(labels_dir, data.paths, config.image_size)
+        labels = _labels_of(args, data, config.image_size, ranks) if config.objective == "labels" else None
         result = train(data.images, labels, args.out, config, weights=args.weights, init=args.init)
         if ranks.main:
             print(format_result(result) + (f"\n{ranks.world} ranks" if ranks.distributed else ""))
@@ -792,6 +822,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="label folder (one .npz per image, labels.json)")
     p.set_defaults(func=cmd_labels)
 
+    p = sub.add_parser("finetune", help="FP32 fine-tuning of the float weights on labels of optical images")
+    _training_options(p)
+    p.add_argument("--out", type=Path, required=True, help="run folder: superpoint_finetuned.pth, model_card.json")
+    p.add_argument("--labels", type=Path, help="label folder (default OUT/labels, made if missing)")
+    p.add_argument("--image-size", type=_size, help="load the images at HxW and train on --size crops of them")
+    p.add_argument("--steps", type=int_at_least(0), default=200, help="optimiser steps (default 200)")
+    p.add_argument("--batch", type=int_at_least(1), default=2, help="image pairs per step (default 2)")
+    p.add_argument("--lr", type=float, default=1e-4, help="learning rate (Adam) (default 1e-4)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine", help="default cosine")
+    p.add_argument(
+        "--distill",
+        type=float,
+        default=1.0,
+        help="weight of the distillation to the start weights, which keeps a short run near them (default 1)",
+    )
+    p.set_defaults(func=cmd_finetune)
+
     p = sub.add_parser("qat", help="quantisation-aware training (Brevitas, the DPU's scheme), then export")
     _training_options(p)
     p.add_argument("--bits", default="8", help="8 (DPU), 4, 3 or first-middle-last such as 4-2-4 (default 8)")
@@ -822,6 +869,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--distill", type=float, default=1.0, help="labels objective: weight of the distillation to FP32 (default 1)"
+    )
+    p.add_argument(
+        "--count-weight",
+        type=float,
+        default=0.0,
+        help="fidelity objective: weight of the per-image point-count term (default 0)",
     )
     p.add_argument(
         "--export-size", type=_size, default=(480, 640), help="export the trained model at HxW (default 480x640)"

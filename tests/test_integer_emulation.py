@@ -74,12 +74,15 @@ def test_a_layer_past_2_24_matches_int64_where_float32_rounds(weights):
     assert not np.array_equal(run_float(spec, codes), want), "float32 accumulation was expected to round here"
 
 
-def test_shifts_outside_the_fast_range_and_fine_biases_take_the_exact_path():
+def test_shifts_outside_the_fast_range_and_fine_biases():
     rng = np.random.default_rng(5)
     big = rng.integers(0, 128, (8, 512, 3, 3)).astype(np.int8), rng.integers(0, 128, (1, 512, 6, 6))
     small = rng.integers(-8, 8, (8, 512, 3, 3)).astype(np.int8), rng.integers(-8, 8, (1, 512, 6, 6))
-    # shift 18 on accumulators past 2^24; shift 8 with a bias finer than the accumulator; shift 5 (fast, a control)
-    for (weight, codes), fp_y, fp_b, path in ((big, -15, 0, "exact"), (small, -5, 4, "exact"), (small, -2, 0, "fast")):
+    # shift 18 on accumulators past 2^24; a bias finer than the accumulator on weights that cannot be scaled to it;
+    # the same on 4-bit weights, which can (fast, shift 8 + 1); shift 5 (fast, a control)
+    wide = rng.integers(-128, 128, (8, 512, 3, 3)).astype(np.int8), small[1]
+    cases = ((big, -15, 0, "exact"), (wide, -5, 4, "exact"), (small, -5, 4, "fast"), (small, -2, 0, "fast"))
+    for (weight, codes), fp_y, fp_b, path in cases:
         spec = ConvSpec(weight, rng.integers(-128, 128, 8).astype(np.int8), 1, 2, fp_b, fp_y)
         want = exact_conv(spec, codes)
         assert (np.abs(want) < 127).mean() > 0.5 and want.any()  # most outputs keep the low bits of the sums

@@ -216,6 +216,27 @@ def test_fidelity_objective_trains_without_labels_and_reduces_its_loss(float_mod
         qat.QatConfig(objective="distill")
 
 
+def test_point_count_term_sees_a_shift_of_the_response_level_and_pushes_it_back():
+    """Equal heads cost nothing; a student whose no-point logit is raised everywhere (fewer points above the
+    threshold, the dark-frame failure) costs more, and its gradient lowers that logit."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    teacher = torch.randn(2, 65, 6, 8, generator=g)
+    teacher[:, 64] += 4  # a dominant no-point class, as in SuperPoint: pixel probabilities near the threshold
+    assert float(qat.losses.point_count(teacher, teacher)) == 0.0
+    student = teacher.clone()
+    student[:, 64] += 0.5
+    student.requires_grad_(True)
+    loss = qat.losses.point_count(student, teacher)
+    loss.backward()
+    assert float(loss) > 0.01
+    assert float(student.grad[:, 64].sum()) > 0, "lowering the no-point logit must lower the loss"
+    bigger = teacher.clone()
+    bigger[:, 64] += 1.0
+    assert float(qat.losses.point_count(bigger, teacher)) > float(loss)
+
+
 def test_crops_keep_the_cell_grid_and_shift_the_labels(images, plain_labels):
     """A 32x32 crop of a 48x64 image sits at a multiple of 8 and its targets are the label points inside it."""
     warp = AdaptationConfig(scale=0.0, rotation_deg=0.0, perspective=0.0, translation=0.0)  # H = identity

@@ -27,6 +27,7 @@ class QatConfig:
     objective: str = "labels"
     distill: float = 1.0  # "labels" only; re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
     heatmap_weight: float = 1.0  # "fidelity" only: weight of the log-heatmap term around the threshold
+    count_weight: float = 0.0  # "fidelity" only: weight of the per-image point-count term
     descriptor_weight: float = 1.0
     positive_margin: float = 1.0
     negative_margin: float = 0.2

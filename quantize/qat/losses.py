@@ -134,6 +134,25 @@ def heatmap_fidelity(semi, semi_t, threshold: float = DEFAULT_THRESHOLD):
     return per_image_mean((student - teacher) ** 2, active)
 
 
+def point_count(semi, semi_t, threshold: float = DEFAULT_THRESHOLD, width: float = 0.25):
+    """Mean over the images of the squared log ratio of the two models' soft counts of pixels above ``threshold``.
+
+    A pixel counts sigmoid((log p - log threshold) / ``width``): near 1 well above the threshold, near 0 well below.
+    The heatmap term weighs every pixel's error alike; a small shift of the whole response level of one image (the
+    dark, low-texture frames) moves many weak points across the threshold at once, and this term sees it.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    log_threshold = float(np.log(threshold))
+
+    def soft_count(logits):
+        log_p = F.log_softmax(logits, dim=1)[:, :64]
+        return torch.sigmoid((log_p - log_threshold) / width).flatten(1).sum(1)
+
+    return ((torch.log1p(soft_count(semi)) - torch.log1p(soft_count(semi_t))) ** 2).mean()
+
+
 def per_image_mean(values, mask):
     """The mean over the images of each image's mean of ``values`` where ``mask`` holds (0 for an image without).
 
@@ -157,6 +176,9 @@ def fidelity_losses(model, teacher, x, config: QatConfig) -> Dict[str, "object"]
     terms["kl"], terms["cosine"] = distillation(semi, desc, semi_t, desc_t)
     terms["heatmap"] = heatmap_fidelity(semi, semi_t)
     terms["total"] = terms["kl"] + config.heatmap_weight * terms["heatmap"] + terms["cosine"]
+    if config.count_weight > 0:
+        terms["count"] = point_count(semi, semi_t)
+        terms["total"] = terms["total"] + config.count_weight * terms["count"]
     return terms
 
 
