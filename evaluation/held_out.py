@@ -6,8 +6,8 @@ and INT8 models evaluated with ``--softmax ps ps-int8``; older reports say ``dpu
 ``fidelity``. Three markdown tables come out: the means per set and configuration; each INT8 model against FP32
 (and its ``ps-int8`` placement against ``ps``) per set and pooled over the sets, with the paired 95 % interval of
 the difference (``evaluation/paired.py``: bootstrap over sequences, pooled sets keep their sequences apart), the
-one-sided bound of the loss, a verdict per bar and the matches kept; and the FP32 keypoints kept per reference
-set.
+one-sided bound of the loss, a verdict per bar and the matches kept; every float model and anchor (fine-tuned
+weights, SIFT, ORB) against FP32 the same way; and the FP32 keypoints kept per reference set.
 """
 
 import json
@@ -35,6 +35,10 @@ LABELS = {
     "qatfidc": "QAT INT8, fidelity, 400 steps on 240x320 crops at 480x640",
     "int4f120": "QAT INT4, fidelity, 120 steps on crops",
     "int4f300": "QAT INT4, fidelity, 300 steps on crops",
+    "fidcount": "QAT INT8, fidelity + point count 1, cosine, 300 steps on crops",
+    "q4c120": "QAT INT4, distillation 4, 120 steps",
+    "q4c500": "QAT INT4, distillation 4, 500 steps",
+    "ft150": "FP32 fine-tuned, 150 steps (CPU)",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),
@@ -143,6 +147,41 @@ def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[
     return lines
 
 
+def _float_rows(folder: Path, sets, names) -> List[dict]:
+    """Per pair: FP32 and each float model or anchor (a report with one configuration), keyed by its name."""
+    out = []
+    for s in sets:
+        reports = {m: {r["pair"]: r for r in _load(folder, f"{s}_{m}")["rows"]} for m in ["fp32"] + list(names)}
+        for pair, r32 in reports["fp32"].items():
+            row = {"pair": f"{s}:{pair}", "fp32": next(v for v in r32.values() if isinstance(v, dict))}
+            for m in names:
+                if pair in reports[m]:
+                    row[m] = next(v for v in reports[m][pair].values() if isinstance(v, dict))
+            out.append(row)
+    return out
+
+
+def float_table(folder: Path) -> List[str]:
+    """Each float model and anchor (other weights, SIFT, ORB) against FP32, per set and pooled: H@3, prec@3, rep."""
+    sets, _, anchors = discover(folder)
+    if not anchors:
+        return []
+    metrics = ["H@3", "prec@3", "rep"]
+    head = "| set | model | " + " | ".join(f"{m} [95 %] | difference to FP32 [95 %]" for m in metrics) + " |"
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    groups = [(s, [s]) for s in sets] + ([("pooled", sets)] if len(sets) > 1 else [])
+    for name, members in groups:
+        rows = _float_rows(folder, members, anchors)
+        for m in anchors:
+            diffs = {d.metric: d for d in compare(rows, "fp32", m, metrics)}
+            cells = [
+                f"{diffs[k].value_b:.3f} | {diffs[k].difference:+.3f} [{diffs[k].low:+.3f}, {diffs[k].high:+.3f}]"
+                for k in metrics
+            ]
+            lines.append(f"| {name} | {label(m)} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def kept_table(folder: Path) -> List[str]:
     lines = [
         "| references | model | FP32 points with an INT8 point within 1 [95 % over the images] / 3 px (10th "
@@ -171,5 +210,5 @@ def tables(folder, bars: Optional[Dict[str, float]] = None) -> str:
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"{folder} is not a folder of results (evaluation/held_out.sh writes one)")
-    parts = [means_table(folder), paired_table(folder, bars), kept_table(folder)]
+    parts = [means_table(folder), paired_table(folder, bars), float_table(folder), kept_table(folder)]
     return "\n\n".join("\n".join(p) for p in parts if p) + "\n"

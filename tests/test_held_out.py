@@ -52,6 +52,7 @@ def test_tables_pair_int8_with_fp32_and_pool_the_sets(tmp_path, capsys):
         "-1.000 [-1.000, -1.000] | 1.000 | outside | 90% [90%, 90%] |"
     ) in text
     assert "| pooled | PTQ default, `ps-int8` vs `ps` | +0.000 [+0.000, +0.000] | 0.000 | within | +1.000" in text
+    assert "| pooled | SIFT | 1.000 | +0.000 [+0.000, +0.000] | 0.900 | +0.100 [+0.100, +0.100] |" in text
     assert main(["eval", "tables", str(tmp_path)]) == 0
     assert "verdict" not in capsys.readouterr().out  # no bars given, no verdict column
 
