@@ -129,6 +129,8 @@ def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[
         rows = _rows(folder, members, int8)
         for m in int8:
             for placement, reference in (("ps", "fp32"), ("ps-int8", "fp32"), ("ps-int8", f"{m} ps")):
+                if not all(c in rows[0] for c in (reference, f"{m} {placement}")):
+                    continue  # a model evaluated with one placement only
                 diffs = {d.metric: d for d in compare(rows, reference, f"{m} {placement}", metrics + ["matches"], bars)}
                 cells = []
                 for metric in metrics:

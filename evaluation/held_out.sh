@@ -46,6 +46,22 @@ MODEL[qatfidc]="$O/qat/qatfidc/export/superpoint_qat_int8_480x640.onnx"
 # shellcheck disable=SC2086
 [ -f "${MODEL[qatfidc]}" ] || timed $B qat --images $TRAIN --exclude "$S/homography" "$S/images" --out "$O/qat/qatfidc" \
     --bits 8 --objective fidelity --image-size 480x640 --steps 400
+# the fidelity objective with the point-count term and a cosine schedule, 300 steps
+MODEL[fidcount]="$O/qat/fidcount/export/superpoint_qat_int8_480x640.onnx"
+# shellcheck disable=SC2086
+[ -f "${MODEL[fidcount]}" ] || timed $B qat --images $TRAIN --exclude "$S/homography" "$S/images" --out "$O/qat/fidcount" \
+    --bits 8 --objective fidelity --image-size 480x640 --steps 300 --count-weight 1 --lr-schedule cosine
+# the INT4 step curve: one run resumed from 120 to 500 steps, each export kept
+for n in 120 500; do
+  MODEL[q4c$n]="$O/qat/q4c_$n/superpoint_qat_int4_480x640.onnx"
+  # shellcheck disable=SC2086
+  [ -f "${MODEL[q4c$n]}" ] || { timed $B qat --images $TRAIN --exclude "$S/homography" "$S/images" --out "$O/qat/q4c" \
+      --labels "$O/qat/labels" --bits 4 --distill 4 --steps $n && cp -r "$O/qat/q4c/export" "$O/qat/q4c_$n"; }
+done
+# the FP32 fine-tune (150 steps on the labels above)
+# shellcheck disable=SC2086
+[ -f "$O/ft150/superpoint_finetuned.pth" ] || timed $B finetune --images $TRAIN --exclude "$S/homography" "$S/images" \
+    --out "$O/ft150" --labels "$O/qat/labels" --steps 150
 
 # 3. every run: FP32, the anchors, each INT8 model with both placements (one network run per image serves both)
 run() { local set=$1 name=$2; shift 2
@@ -55,13 +71,17 @@ for set in real outdoor_v outdoor_i indoor_v; do
   run "$set" fp32 --backend torch
   run "$set" sift --detector sift
   run "$set" orb --detector orb
-  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps ps-int8; done
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc fidcount; do
+    run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps ps-int8
+  done
+  for name in q4c120 q4c500; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps; done
+  run "$set" ft150 --backend torch --weights "$O/ft150/superpoint_finetuned.pth"
 done
 
 # 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)
 FP32="${MODEL[ptq]%.onnx}_fp32.onnx"
 for r in real outdoor indoor; do
-  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc; do
+  for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc fidcount; do
     [ -f "$O/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$FP32" --int8 "${MODEL[$name]}" --images "$O/refs/$r" \
         --sensitivity-images 0 --stages --json "$O/fid_${r}_${name}.json"
   done

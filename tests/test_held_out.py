@@ -42,9 +42,10 @@ def test_tables_pair_int8_with_fp32_and_pool_the_sets(tmp_path, capsys):
             tmp_path / f"{s}_ptq.json", {"int8 ps": [_entry(0.0, 0.8, 90)] * 8, "int8 dpu": [_entry(1.0, 0.8, 95)] * 8}
         )
         _report(tmp_path / f"{s}_sift.json", {"sift": [_entry(1.0, 0.9, 300)] * 8})
+        _report(tmp_path / f"{s}_qat4.json", {"int8 ps": [_entry(1.0, 0.7, 100)] * 8})  # one placement only
     _report(tmp_path / "outdoor_v_ptq.json", {"int8 ps": [_entry(0.0, 0.8, 90)] * 8})  # no FP32 for this set
     sets, int8, anchors = discover(tmp_path)
-    assert sets == ["real", "indoor_v"] and int8 == ["ptq"] and anchors == ["sift"]
+    assert sets == ["real", "indoor_v"] and int8 == ["ptq", "qat4"] and anchors == ["sift"]
     text = tables(tmp_path, {"prec@3": 0.02, "H@3": 0.03})
     assert "| real | PTQ default, `ps` | 0 | 0.500 | 0.500 |" in text and "| indoor_v | SIFT |" in text
     assert (
@@ -52,6 +53,8 @@ def test_tables_pair_int8_with_fp32_and_pool_the_sets(tmp_path, capsys):
         "-1.000 [-1.000, -1.000] | 1.000 | outside | 90% [90%, 90%] |"
     ) in text
     assert "| pooled | PTQ default, `ps-int8` vs `ps` | +0.000 [+0.000, +0.000] | 0.000 | within | +1.000" in text
+    assert "| pooled | QAT INT4, distillation 4, `ps` | -0.100 [-0.100, -0.100]" in text
+    assert "QAT INT4, distillation 4, `ps-int8`" not in text
     assert "| pooled | SIFT | 1.000 | +0.000 [+0.000, +0.000] | 0.900 | +0.100 [+0.100, +0.100] |" in text
     assert main(["eval", "tables", str(tmp_path)]) == 0
     assert "verdict" not in capsys.readouterr().out  # no bars given, no verdict column
