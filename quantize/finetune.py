@@ -27,6 +27,21 @@ from .qat.losses import make_batch, qat_losses
 
 WEIGHTS_NAME = "superpoint_finetuned.pth"
 CARD_NAME = "model_card.json"
+CARD_SETTINGS = (  # the QatConfig fields a fine-tune reads
+    "steps",
+    "batch",
+    "size",
+    "image_size",
+    "lr",
+    "lr_schedule",
+    "distill",
+    "descriptor_weight",
+    "positive_margin",
+    "negative_margin",
+    "seed",
+    "device",
+    "warp",
+)
 
 
 @dataclass
@@ -115,7 +130,7 @@ def finetune(
         "data": {"images": len(images), "sources": [str(s) for s in sources], "labels": "homographic adaptation"},
         "steps": config.steps,
         "seconds": round(seconds, 1),
-        "config": {k: v for k, v in asdict(config).items() if k not in ("fix_point_lr", "calibration_images")},
+        "config": {k: v for k, v in asdict(config).items() if k in CARD_SETTINGS},
         "losses": {
             "first_10_steps": mean_losses(history, slice(0, 10)),
             "last_10_steps": mean_losses(history, slice(-10, None)),

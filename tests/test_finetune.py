@@ -39,6 +39,7 @@ def test_finetune_writes_loadable_weights_and_a_true_model_card(data, tmp_path, 
     assert card["sha256"] == result.sha256 == sha256_of(tmp_path / ft.WEIGHTS_NAME)
     assert card["started_from"]["sha256"] == sha256_of(weights_path)
     assert card["data"] == {"images": len(images.images), "sources": ["tum"], "labels": "homographic adaptation"}
+    assert "bits" not in card["config"] and card["config"]["distill"] == 0.0
     assert card["steps"] == 8 and set(card["losses"]["last_10_steps"]) == {"detector", "descriptor", "total"}
     tuned, info = load_superpoint(tmp_path / ft.WEIGHTS_NAME)
     start, start_info = load_superpoint(weights_path)
