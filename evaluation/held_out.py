@@ -169,7 +169,7 @@ def float_table(folder: Path) -> List[str]:
     if not anchors:
         return []
     metrics = ["H@3", "prec@3", "rep"]
-    head = "| set | model | " + " | ".join(f"{m} [95 %] | difference to FP32 [95 %]" for m in metrics) + " |"
+    head = "| set | model | " + " | ".join(f"{m} | difference to FP32 [95 %]" for m in metrics) + " |"
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     groups = [(s, [s]) for s in sets] + ([("pooled", sets)] if len(sets) > 1 else [])
     for name, members in groups:
