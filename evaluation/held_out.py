@@ -38,6 +38,7 @@ LABELS = {
     "fidcount": "QAT INT8, fidelity + point count 1, cosine, 300 steps on crops",
     "q4c120": "QAT INT4, distillation 4, 120 steps",
     "q4c500": "QAT INT4, distillation 4, 500 steps",
+    "q4c1000": "QAT INT4, distillation 4, 1000 steps (collapsed)",
     "ft150": "FP32 fine-tuned, 150 steps (CPU)",
 }
 MEANS = (

@@ -51,8 +51,8 @@ MODEL[fidcount]="$O/qat/fidcount/export/superpoint_qat_int8_480x640.onnx"
 # shellcheck disable=SC2086
 [ -f "${MODEL[fidcount]}" ] || timed $B qat --images $TRAIN --exclude "$S/homography" "$S/images" --out "$O/qat/fidcount" \
     --bits 8 --objective fidelity --image-size 480x640 --steps 300 --count-weight 1 --lr-schedule cosine
-# the INT4 step curve: one run resumed from 120 to 500 steps, each export kept
-for n in 120 500; do
+# the INT4 step curve: one run resumed from 120 to 500 and 1000 steps, each export kept
+for n in 120 500 1000; do
   MODEL[q4c$n]="$O/qat/q4c_$n/superpoint_qat_int4_480x640.onnx"
   # shellcheck disable=SC2086
   [ -f "${MODEL[q4c$n]}" ] || { timed $B qat --images $TRAIN --exclude "$S/homography" "$S/images" --out "$O/qat/q4c" \
@@ -74,7 +74,7 @@ for set in real outdoor_v outdoor_i indoor_v; do
   for name in ptq ptq_bc adaround qat8 qat8_d4 qat4 qatfidc fidcount; do
     run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps ps-int8
   done
-  for name in q4c120 q4c500; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps; done
+  for name in q4c120 q4c500 q4c1000; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps; done
   run "$set" ft150 --backend torch --weights "$O/ft150/superpoint_finetuned.pth"
 done
 

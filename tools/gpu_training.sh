@@ -25,7 +25,7 @@ stage() {  # stage NAME COMMAND...: run it, log its seconds and exit status
   return $rc
 }
 common=(--images "$@" "${EXCLUDE_ARGS[@]}" --size "$SIZE" --device "$DEVICE" --batch "$BATCH" --labels "$OUT/labels"
-  --homographies "${HOMOGRAPHIES:-25}")
+  --homographies "${HOMOGRAPHIES:-25}" --lr-schedule cosine)  # constant lr made INT4 worse after 500 CPU steps
 stage labels "${B[@]}" labels --images "$@" "${EXCLUDE_ARGS[@]}" --size "$SIZE" --device "$DEVICE" \
   --homographies "${HOMOGRAPHIES:-25}" --out "$OUT/labels"
 stage finetune "${B[@]}" finetune "${common[@]}" --steps "${STEPS_FT:-2000}" --out "$OUT/fp32"
