@@ -23,7 +23,7 @@ from ..core.errors import ConfigError
 from ..core.io import write_bytes_atomic, write_json_atomic
 from .qat import distributed
 from .qat.config import QatConfig
-from .qat.losses import make_batch, qat_losses
+from .qat.losses import qat_losses
 
 WEIGHTS_NAME = "superpoint_finetuned.pth"
 CARD_NAME = "model_card.json"
@@ -82,7 +82,7 @@ def finetune(
     from ..models.deployable import deployable
     from ..models.weights import load_superpoint
     from .labels import AdaptationConfig
-    from .qat.training import lr_factor
+    from .qat.training import lr_factor, step_batch
 
     if config.objective != "labels":
         raise ConfigError("fine-tuning trains on labels; the fidelity objective would only copy the start weights")
@@ -106,10 +106,7 @@ def finetune(
     history: List[Dict[str, float]] = []
     t0 = time.perf_counter()
     for step in tqdm(range(config.steps), desc="fine-tune FP32", unit="step", disable=not progress):
-        indices = distributed.shard(len(images), config.batch, step, config.seed, ranks)
-        rngs = [distributed.warp_rng(config.seed, step, slot) for slot in distributed.slots(config.batch, ranks)]
-        batch = make_batch(images, labels, indices, rngs, warp, crop=config.size)
-        terms = qat_losses(student, teacher, batch, config, device)
+        terms = qat_losses(student, teacher, step_batch(images, labels, step, config, ranks, warp), config, device)
         optimizer.zero_grad()
         terms["total"].backward()
         for group in optimizer.param_groups:

@@ -46,6 +46,13 @@ def _optimizer(model, config: QatConfig):
     )
 
 
+def step_batch(images: np.ndarray, labels, step: int, config: QatConfig, ranks, warp) -> dict:
+    """This rank's share of the global batch of ``step``: its images and their warps depend on the step alone."""
+    indices = distributed.shard(len(images), config.batch, step, config.seed, ranks)
+    rngs = [distributed.warp_rng(config.seed, step, slot) for slot in distributed.slots(config.batch, ranks)]
+    return make_batch(images, labels, indices, rngs, warp, crop=config.size)
+
+
 def train(
     images: np.ndarray, labels, out_dir, config: QatConfig = QatConfig(), weights=None, init=None, progress: bool = True
 ) -> QatResult:
@@ -123,10 +130,7 @@ def train(
         total=config.steps,
     )
     for step in bar:
-        indices = distributed.shard(len(images), config.batch, step, config.seed, ranks)
-        rngs = [distributed.warp_rng(config.seed, step, slot) for slot in distributed.slots(config.batch, ranks)]
-        batch = make_batch(images, labels, indices, rngs, warp, crop=config.size)
-        terms = qat_losses(net, teacher, batch, config, device)
+        terms = qat_losses(net, teacher, step_batch(images, labels, step, config, ranks, warp), config, device)
         optimizer.zero_grad()
         terms["total"].backward()
         factor = _set_lr(optimizer, config, step)
