@@ -17,6 +17,10 @@ from .pathlike import PathLike
 
 CACHE_ENV = "SUPERPOINT_DPU_CACHE"
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"  # data/ of a checkout, superpoint_dpu/data of a wheel
+# The project's own weights, shipped under data/weights/ beside their model cards: name -> (file, SHA-256).
+PROJECT_WEIGHTS = {
+    "optical": ("superpoint_optical.pth", "3a08ce1bd7387d621b93d76d6d5844be027f21feba97e715bacad3502004a2c4"),
+}
 
 
 def cache_dir() -> Path:
@@ -54,5 +58,19 @@ def sample_path(*parts: str) -> Path:
         raise SuperPointDpuError(
             f"sample data {path} is not there (it ships in the package as superpoint_dpu/data, and this "
             f"installation lacks it); reinstall superpoint-dpu, or pass your own files instead"
+        )
+    return path
+
+
+def project_weights(name: str) -> Path:
+    """The shipped weights file called ``name`` (PROJECT_WEIGHTS), checked against its SHA-256."""
+    if name not in PROJECT_WEIGHTS:
+        raise SuperPointDpuError(f"no shipped weights called {name!r}; the names are {sorted(PROJECT_WEIGHTS)}")
+    filename, digest = PROJECT_WEIGHTS[name]
+    path = sample_path("weights", filename)
+    found = sha256_of(path)
+    if found != digest:
+        raise SuperPointDpuError(
+            f"{path} has SHA-256 {found}, expected {digest} (a damaged installation); reinstall superpoint-dpu"
         )
     return path

@@ -40,6 +40,7 @@ LABELS = {
     "q4c500": "QAT INT4, distillation 4, 500 steps",
     "q4c1000": "QAT INT4, distillation 4, 1000 steps (collapsed)",
     "ft150": "FP32 fine-tuned, 150 steps (CPU)",
+    "optical": "FP32 fine-tuned on permissive images, 200 steps (CPU; shipped as `optical`)",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),

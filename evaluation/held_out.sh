@@ -63,6 +63,12 @@ done
 [ -f "$O/ft150/superpoint_finetuned.pth" ] || timed $B finetune --images $TRAIN --exclude "$S/homography" "$S/images" \
     --out "$O/ft150" --labels "$O/qat/labels" --steps 150
 
+# the shipped `optical` weights: the same fine-tune on the permissively licensed images only (no KITTI), 200 steps
+OPEN="$S/tum/rgbd_dataset_freiburg2_desk_snippet/rgb $S/tum/fr2_desk_depth_pair/rgb $S/icl_nuim/living_room_5/rgb skimage"
+# shellcheck disable=SC2086
+[ -f "$O/optical/superpoint_finetuned.pth" ] || timed $B finetune --images $OPEN --exclude "$S/homography" "$S/images" \
+    --out "$O/optical" --steps 200
+
 # 3. every run: FP32, the anchors, each INT8 model with both placements (one network run per image serves both)
 run() { local set=$1 name=$2; shift 2
   [ -f "$O/${set}_${name}.json" ] || timed $B eval hpatches "${SETS[$set]}" --size 480x640 --means-only \
@@ -76,6 +82,7 @@ for set in real outdoor_v outdoor_i indoor_v; do
   done
   for name in q4c120 q4c500 q4c1000; do run "$set" "$name" --backend int8 --model "${MODEL[$name]}" --softmax ps; done
   run "$set" ft150 --backend torch --weights "$O/ft150/superpoint_finetuned.pth"
+  run "$set" optical --backend torch --weights "$O/optical/superpoint_finetuned.pth"
 done
 
 # 4. FP32 keypoints kept and descriptor cosine on the reference views (against the FP32 model PTQ quantised)

@@ -18,6 +18,7 @@ from .cli_args import (
     probability,
     side,
     size,
+    weights_file,
 )
 from .core.contract import (
     BACKEND_HELP,
@@ -41,8 +42,9 @@ PER_FRAME_PLACEMENTS = PLACEMENTS + tuple(PLACEMENT_ALIASES)  # "auto" decides p
 def _weights_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--weights",
-        type=input_file,
-        help="SuperPoint weights file (.pth/.pt; default: $SUPERPOINT_DPU_WEIGHTS, else the built-in open weights)",
+        type=weights_file,
+        help="SuperPoint weights file (.pth/.pt), or 'optical' (the project's fine-tune for optical images, "
+        "data/weights/superpoint_optical.json); default: $SUPERPOINT_DPU_WEIGHTS, else the built-in open weights",
     )
 
 
@@ -677,7 +679,9 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=_size, default=(240, 320), help="training size HxW (default 240x320)")
     parser.add_argument("--num-images", type=int, help="use at most N images (sampled, seeded)")
     parser.add_argument("--homographies", type=int, default=25, help="homographies per image for the labels")
-    parser.add_argument("--weights", type=Path, help="float weights (default: the built-in)")
+    parser.add_argument(
+        "--weights", type=weights_file, help="float weights file, or 'optical' (shipped); default: the built-in"
+    )
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train")
     parser.add_argument("--seed", type=int, default=0, help="seed of the image sample, the warps and the batches")
     parser.add_argument(

@@ -50,6 +50,15 @@ def input_file(text: str) -> Path:
     return path
 
 
+def weights_file(text: str):
+    """An existing weights file, or the name of weights the project ships (core/artifacts.PROJECT_WEIGHTS)."""
+    from .core.artifacts import PROJECT_WEIGHTS
+
+    if text in PROJECT_WEIGHTS and not Path(text).exists():
+        return text
+    return input_file(text)
+
+
 def input_folder(text: str) -> Path:
     """An existing folder."""
     path = Path(text)
