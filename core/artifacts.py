@@ -11,8 +11,9 @@ board-side runtime can find an export without importing the quantiser.
 import hashlib
 import os
 from pathlib import Path
+from typing import Optional
 
-from .errors import SuperPointDpuError
+from .errors import SuperPointDpuError, WeightsError
 from .pathlike import PathLike
 
 CACHE_ENV = "SUPERPOINT_DPU_CACHE"
@@ -62,15 +63,21 @@ def sample_path(*parts: str) -> Path:
     return path
 
 
+def shipped_weights_name(value) -> Optional[str]:
+    """``value`` as the name of shipped weights (PROJECT_WEIGHTS), or None: a file of that name wins."""
+    text = str(value)
+    return text if text in PROJECT_WEIGHTS and not Path(text).exists() else None
+
+
 def project_weights(name: str) -> Path:
     """The shipped weights file called ``name`` (PROJECT_WEIGHTS), checked against its SHA-256."""
     if name not in PROJECT_WEIGHTS:
-        raise SuperPointDpuError(f"no shipped weights called {name!r}; the names are {sorted(PROJECT_WEIGHTS)}")
+        raise WeightsError(f"no shipped weights called {name!r}; the names are {sorted(PROJECT_WEIGHTS)}")
     filename, digest = PROJECT_WEIGHTS[name]
     path = sample_path("weights", filename)
     found = sha256_of(path)
     if found != digest:
-        raise SuperPointDpuError(
+        raise WeightsError(
             f"{path} has SHA-256 {found}, expected {digest} (a damaged installation); reinstall superpoint-dpu"
         )
     return path

@@ -52,11 +52,9 @@ def input_file(text: str) -> Path:
 
 def weights_file(text: str):
     """An existing weights file, or the name of weights the project ships (core/artifacts.PROJECT_WEIGHTS)."""
-    from .core.artifacts import PROJECT_WEIGHTS
+    from .core.artifacts import shipped_weights_name
 
-    if text in PROJECT_WEIGHTS and not Path(text).exists():
-        return text
-    return input_file(text)
+    return shipped_weights_name(text) or input_file(text)
 
 
 def input_folder(text: str) -> Path:

@@ -5,7 +5,7 @@ import pytest
 pytest.importorskip("torch", reason="needs the host or dev extras")
 import torch
 
-from superpoint_dpu.core.artifacts import CACHE_ENV, sha256_of
+from superpoint_dpu.core.artifacts import CACHE_ENV, PROJECT_WEIGHTS, sha256_of
 from superpoint_dpu.core.errors import WeightsError
 from superpoint_dpu.models import weights as W
 from superpoint_dpu.models.superpoint import MagicLeapSuperPoint, OpenSuperPoint
@@ -148,14 +148,14 @@ def test_shipped_optical_weights_load_by_name_and_are_checked(monkeypatch, tmp_p
     path, source = W.resolve_weights("optical")
     assert path.name == "superpoint_optical.pth" and "superpoint-dpu's own" in source
     net, info = W.load_superpoint("optical")
-    assert info.sha256 == W.PROJECT_WEIGHTS["optical"][1] and info.layout == "open"
+    assert info.sha256 == PROJECT_WEIGHTS["optical"][1] and info.layout == "open"
     monkeypatch.setenv(W.WEIGHTS_ENV, "optical")
     assert W.resolve_weights()[0] == path
     card = path.with_suffix(".json")
     assert card.is_file() and '"sha256": "{}"'.format(info.sha256) in card.read_text()
     # a damaged installation is named, not loaded
-    monkeypatch.setitem(W.PROJECT_WEIGHTS, "optical", ("superpoint_optical.pth", "0" * 64))
-    with pytest.raises(Exception, match="damaged installation"):
+    monkeypatch.setitem(PROJECT_WEIGHTS, "optical", ("superpoint_optical.pth", "0" * 64))
+    with pytest.raises(WeightsError, match="damaged installation"):
         W.resolve_weights("optical")
     # a file called like a name in the working folder is a file, not the name
     monkeypatch.chdir(tmp_path)
