@@ -51,10 +51,10 @@ def input_file(text: str) -> Path:
 
 
 def weights_file(text: str):
-    """An existing weights file, or the name of weights the project ships (core/artifacts.PROJECT_WEIGHTS)."""
-    from .core.artifacts import shipped_weights_name
+    """An existing weights file, or the name of weights the project knows (core/artifacts.weights_name)."""
+    from .core.artifacts import weights_name
 
-    return shipped_weights_name(text) or input_file(text)
+    return weights_name(text) or input_file(text)
 
 
 def input_folder(text: str) -> Path:
