@@ -106,7 +106,7 @@ mkdir -p "$P/cache"
     --out "$P/ptq_int8.onnx"
 # shellcheck disable=SC2086
 [ -f "$P/qat/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
-    "$S/images" --out "$P/qat" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 200
+    "$S/images" --out "$P/qat" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 175
 declare -A OPT=([ptqopt]="$P/ptq_int8.onnx" [qatopt]="$P/qat/export/superpoint_qat_int8_480x640.onnx")
 for set in real outdoor_v outdoor_i indoor_v; do
   ln -sf "$O/${set}_optical.json" "$P/${set}_fp32.json"

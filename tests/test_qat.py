@@ -252,11 +252,17 @@ def test_crops_keep_the_cell_grid_and_shift_the_labels(images, plain_labels):
         qat.QatConfig(size=(64, 64), image_size=(48, 64))
 
 
-def test_training_is_resumable_and_checkpointed(trained):
+def test_training_is_resumable_and_checkpointed(trained, images, plain_labels, weights_path):
     checkpoint, result = trained
     payload = qat.read_checkpoint(checkpoint)
     assert payload["step"] == 3 and len(payload["state"]["history"]) == 3
     assert len(result.losses) == 3 and all(np.isfinite(r["total"]) for r in result.losses)
+    # asking for fewer steps than the checkpoint holds is refused: it would export the longer run as the shorter
+    before = checkpoint.read_bytes()
+    config = qat.QatConfig(steps=2, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2, lr_schedule="cosine")
+    with pytest.raises(ConfigError, match="holds 3 steps, more than the 2 asked for"):
+        qat.train(images.images, plain_labels, checkpoint.parent, config, weights=weights_path, progress=False)
+    assert checkpoint.read_bytes() == before
 
 
 def test_cosine_schedule_anneals_both_learning_rates(trained):

@@ -413,7 +413,9 @@ def test_one_thousand_seeded_mutations(raw, record_property):
     record_property("max_seconds", worst)
     print(f"1000 mutations: {parsed} parsed, {refused} XModelError, max {worst * 1000:.1f} ms")
     assert parsed + refused == 1000 and refused > 0 and parsed > 0
-    assert worst < 1.0
+    # a guard against a mutation that makes the parser hang (a length field read as a loop count), not a speed
+    # claim: one parse takes milliseconds, and a loaded 2-core CI machine once took 1.2 s
+    assert worst < 10.0
 
 
 _POSITIONS = st.one_of(st.integers(0, 4095), st.integers(-8192, -1), st.floats(0, 1, exclude_max=True))

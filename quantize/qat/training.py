@@ -102,6 +102,11 @@ def train(
     if resume is not None and _same_run(resume["state"].get("config", {}), state["config"]):
         model, payload = load_qat_model(checkpoint)
         start, history = payload["step"], payload["state"].get("history", [])
+        if start > config.steps:
+            raise ConfigError(
+                f"{checkpoint} holds {start} steps, more than the {config.steps} asked for; ask for at least "
+                f"{start} (--steps), or train into another --out"
+            )
     else:
         if init is not None:
             source, _ = load_qat_model(init, spec)
@@ -143,7 +148,7 @@ def train(
         done = step + 1
         if ranks.main and (done % config.checkpoint_every == 0 or done == config.steps):
             save_checkpoint(checkpoint, model, optimizer, done, {**state, "history": history})
-    if ranks.main and start >= config.steps:
+    if ranks.main and start == config.steps:
         save_checkpoint(checkpoint, model, optimizer, config.steps, {**state, "history": history})
     distributed.barrier(ranks)
     return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), moves)
