@@ -41,6 +41,8 @@ LABELS = {
     "q4c1000": "QAT INT4, distillation 4, 1000 steps (collapsed)",
     "ft150": "FP32 fine-tuned, 150 steps (CPU)",
     "optical": "FP32 fine-tuned on permissive images, 200 steps (CPU; shipped as `optical`)",
+    "ptqopt": "PTQ from `optical`",
+    "qatopt": "QAT INT8 from `optical`, fidelity, 175 steps on crops",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),
