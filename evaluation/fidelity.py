@@ -32,6 +32,7 @@ from ..runtime.emulation import EmulationBackend
 from ..runtime.pipeline import SuperPoint
 from ..runtime.preprocess import float_input, preprocess, quantize_input
 from .detector_metrics import matching_metrics
+from .hpatches import grey_level_noise
 from .paired import PairedDifference, compare, format_differences, mean_interval
 from .stages import format_stages, nearest_distances
 
@@ -53,6 +54,7 @@ class FidelityReport:
     noise: Dict[str, Dict[str, List[float]]] = field(default_factory=dict)  # config -> metric -> per repeat
     paired: List[Dict] = field(default_factory=list)  # each INT8 placement against FP32, evaluation/paired.py
     stages: Dict = field(default_factory=dict)  # where the keypoints go, evaluation/stages.py
+    keypoints_by_placement: Dict[str, Dict] = field(default_factory=dict)  # keypoints' rows for ps-int8
 
     def to_dict(self) -> Dict:
         return asdict(self)
@@ -96,6 +98,17 @@ def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
     return row
 
 
+KEYPOINT_PLACEMENTS = ("ps", "ps-int8")  # the keypoint agreement is measured for each (ps: FidelityReport.keypoints)
+
+
+def _agreement(rows: Dict[str, List[float]]) -> Dict:
+    """Means over the images of each agreement fraction, and a 95 % interval of the 1 px ones."""
+    return {
+        **{k: float(np.mean(v)) for k, v in rows.items()},
+        **{f"{k}_interval": list(mean_interval(v)) for k, v in rows.items() if k.endswith("1px")},
+    }
+
+
 def fidelity(
     fp32_model,
     int8_model,
@@ -130,16 +143,17 @@ def fidelity(
 
     sp32 = SuperPoint(fp32, max_keypoints=max_keypoints)
     sp8 = SuperPoint(int8, max_keypoints=max_keypoints)
-    agree = {"int8_within_1px": [], "int8_within_3px": [], "fp32_within_1px": [], "fp32_within_3px": []}
+    agree = {p: {f"{a}_within_{t}px": [] for a in ("int8", "fp32") for t in (1, 3)} for p in KEYPOINT_PLACEMENTS}
     cosines, cells = [], []
     for image in tqdm(pre_images, desc="keypoints", unit="img", disable=not progress):
         f32 = sp32.detect(image)
-        f8 = sp8.detect_placements(image, ("ps", "ps-sparse"))
-        k8 = f8["ps"].keypoints
-        d_int8, d_fp32 = nearest_distances(k8, f32.keypoints), nearest_distances(f32.keypoints, k8)
-        for t in (1, 3):
-            agree[f"int8_within_{t}px"].append(float(np.mean(d_int8 <= t)) if len(d_int8) else 1.0)
-            agree[f"fp32_within_{t}px"].append(float(np.mean(d_fp32 <= t)) if len(d_fp32) else 1.0)
+        f8 = sp8.detect_placements(image, ("ps-sparse", *KEYPOINT_PLACEMENTS))
+        for placement, rows in agree.items():
+            k8 = f8[placement].keypoints
+            d_int8, d_fp32 = nearest_distances(k8, f32.keypoints), nearest_distances(f32.keypoints, k8)
+            for t in (1, 3):
+                rows[f"int8_within_{t}px"].append(float(np.mean(d_int8 <= t)) if len(d_int8) else 1.0)
+                rows[f"fp32_within_{t}px"].append(float(np.mean(d_fp32 <= t)) if len(d_fp32) else 1.0)
         if len(f32):
             raw = int8.run(quantize_input(image, int8.input.fix_point))["desc"][0]
             d8 = sample_descriptors(raw, f32.keypoints)
@@ -152,15 +166,13 @@ def fidelity(
         list(int8.fixed_size),
         len(pre_images),
         tensors,
-        {
-            **{k: float(np.mean(v)) for k, v in agree.items()},
-            **{f"{k}_interval": list(mean_interval(v)) for k, v in agree.items() if k.endswith("1px")},
-        },
+        _agreement(agree["ps"]),
         {
             "median": float(np.median(cosines)) if cosines else float("nan"),
             "mean": float(np.mean(cosines)) if cosines else float("nan"),
         },
         cells_evaluated=float(np.mean(cells)),
+        keypoints_by_placement={p: _agreement(rows) for p, rows in agree.items() if p != "ps"},
     )
     if pairs:
         report.pair_rows, report.pairs = pair_metrics(sp32, sp8, pairs, progress)
@@ -198,15 +210,6 @@ def fidelity(
 
 NOISE_METRICS = ("precision@3px", "homography@3px")
 PAIRED_METRICS = ("prec@3", "H@3", "matches")
-
-
-def grey_level_noise(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``image`` with every value moved by -1, 0 or +1 grey level (of 255 for float images), clipped."""
-    step = rng.integers(-1, 2, image.shape)
-    if np.issubdtype(image.dtype, np.integer):
-        info = np.iinfo(image.dtype)
-        return np.clip(image.astype(np.int64) + step, info.min, info.max).astype(image.dtype)
-    return np.clip(image + step / 255.0, 0.0, 1.0).astype(image.dtype)
 
 
 def pair_metrics(
@@ -253,12 +256,16 @@ def format_report(report: FidelityReport) -> str:
         f"{t['semi']['max_error_steps']:.0f} steps of 2^{-t['semi']['fix_point']}",
         f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
         f"{t['desc']['max_error_steps']:.0f} steps of 2^{-t['desc']['fix_point']}",
-        "keypoints: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}{}".format(
-            report.keypoints["int8_within_1px"],
-            report.keypoints["int8_within_3px"],
-            report.keypoints["fp32_within_1px"],
-            report.keypoints["fp32_within_3px"],
-            _interval_text(report.keypoints.get("fp32_within_1px_interval")),
+        *(
+            "keypoints{}: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}{}".format(
+                "" if placement == "ps" else f" ({placement})",
+                k["int8_within_1px"],
+                k["int8_within_3px"],
+                k["fp32_within_1px"],
+                k["fp32_within_3px"],
+                _interval_text(k.get("fp32_within_1px_interval")),
+            )
+            for placement, k in {"ps": report.keypoints, **report.keypoints_by_placement}.items()
         ),
         f"descriptor cosine at FP32 keypoints: median {report.descriptor_cosine['median']:.3f}, "
         f"mean {report.descriptor_cosine['mean']:.3f}; ps-sparse evaluated "

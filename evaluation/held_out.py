@@ -43,6 +43,8 @@ LABELS = {
     "optical": "FP32 fine-tuned on permissive images, 200 steps (CPU; shipped as `optical`)",
     "ptqopt": "PTQ from `optical`",
     "qatopt": "QAT INT8 from `optical`, fidelity, 175 steps on crops",
+    "adaopt": "PTQ + AdaRound from `optical`",
+    "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),
@@ -188,12 +190,18 @@ def float_table(folder: Path) -> List[str]:
     return lines
 
 
+def _interval(keypoints: Dict) -> str:
+    low, high = keypoints.get("fp32_within_1px_interval") or (None, None)
+    return f" [{low:.3f}, {high:.3f}]" if low is not None else ""
+
+
 def kept_table(folder: Path) -> List[str]:
     lines = [
         "| references | model | FP32 points with an INT8 point within 1 [95 % over the images] / 3 px (10th "
         "percentile at 1 px) | "
-        "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) |",
-        "|---|---|---|---|---|",
+        "INT8 points with an FP32 point within 1 / 3 px | descriptor cosine (median) | with `ps-int8`: FP32 points "
+        "kept within 1 px [95 %] / INT8 points with an FP32 point within 1 px |",
+        "|---|---|---|---|---|---|",
     ]
     for r in REFERENCES:
         names = {p: p.stem[len(r) + 5 :] for p in folder.glob(f"fid_{r}_*.json") if p.is_file()}
@@ -202,12 +210,16 @@ def kept_table(folder: Path) -> List[str]:
             k, c = report["keypoints"], report["descriptor_cosine"]
             rows = report.get("stages", {}).get("rows", [])
             p10 = f" ({rows[-1]['keypoints_kept_p10']:.3f})" if rows else ""
-            low, high = k.get("fp32_within_1px_interval") or (None, None)
-            interval = f" [{low:.3f}, {high:.3f}]" if low is not None else ""
+            ps_int8 = report.get("keypoints_by_placement", {}).get("ps-int8")
+            other = (
+                f"{ps_int8['fp32_within_1px']:.3f}{_interval(ps_int8)} / {ps_int8['int8_within_1px']:.3f}"
+                if ps_int8
+                else ""
+            )
             lines.append(
-                f"| {r} ({report['images']}) | {label(names[path])} | {k['fp32_within_1px']:.3f}{interval} / "
+                f"| {r} ({report['images']}) | {label(names[path])} | {k['fp32_within_1px']:.3f}{_interval(k)} / "
                 f"{k['fp32_within_3px']:.3f}{p10} | {k['int8_within_1px']:.3f} / {k['int8_within_3px']:.3f} | "
-                f"{c['median']:.3f} |"
+                f"{c['median']:.3f} | {other} |"
             )
     return lines if len(lines) > 2 else []
 

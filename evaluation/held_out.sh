@@ -66,6 +66,7 @@ done
 
 # the shipped `optical` weights: the same fine-tune on the permissively licensed images only (no KITTI), 200 steps
 OPEN="$S/tum/rgbd_dataset_freiburg2_desk_snippet/rgb $S/tum/fr2_desk_depth_pair/rgb $S/icl_nuim/living_room_5/rgb skimage"
+OPEN_CAL="$S/tum/rgbd_dataset_freiburg2_desk_snippet/rgb $S/icl_nuim/living_room_5/rgb $S/tum/fr2_desk_depth_pair/rgb"
 # shellcheck disable=SC2086
 [ -f "$O/optical/superpoint_finetuned.pth" ] || timed $B finetune --images $OPEN --exclude "$S/homography" "$S/images" \
     --out "$O/optical" --weights $W --steps 200
@@ -107,7 +108,11 @@ mkdir -p "$P/cache"
 # shellcheck disable=SC2086
 [ -f "$P/qat/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
     "$S/images" --out "$P/qat" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 175
-declare -A OPT=([ptqopt]="$P/ptq_int8.onnx" [qatopt]="$P/qat/export/superpoint_qat_int8_480x640.onnx")
+# shellcheck disable=SC2086
+[ -f "$P/adaround_int8.onnx" ] || timed $B quantize --images $OPEN_CAL --height 480 --width 640 --weights optical \
+    --algorithm adaround --num-images 16 --out "$P/adaround_int8.onnx"
+declare -A OPT=([ptqopt]="$P/ptq_int8.onnx" [qatopt]="$P/qat/export/superpoint_qat_int8_480x640.onnx"
+                [adaopt]="$P/adaround_int8.onnx")
 for set in real outdoor_v outdoor_i indoor_v; do
   ln -sf "$O/${set}_optical.json" "$P/${set}_fp32.json"
   ln -sf "$O/${set}_sift.json" "$P/${set}_sift.json"
@@ -124,3 +129,14 @@ for r in real outdoor indoor; do
   done
 done
 $B eval tables "$P" --bar prec@3=0.02,H@3=0.03 | tee "$P/tables.md"
+
+# 7. the noise floor of the pair metrics: optical's FP32 again with every pixel moved by -1/0/+1 grey level, scored
+# against its clean run like an INT8 model (a folder of its own)
+N="$O/noise_floor"
+mkdir -p "$N/cache"
+for set in real outdoor_v outdoor_i indoor_v; do
+  ln -sf "$O/${set}_optical.json" "$N/${set}_fp32.json"
+  [ -f "$N/${set}_noise0.json" ] || timed $B eval hpatches "${SETS[$set]}" --size 480x640 --means-only \
+      --json "$N/${set}_noise0.json" --cache "$N/cache/${set}_noise0" --backend torch --weights optical --grey-noise 0
+done
+$B eval tables "$N" --bar prec@3=0.02,H@3=0.03 | tee "$N/tables.md"

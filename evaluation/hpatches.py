@@ -6,6 +6,7 @@ needs no change) and ``fit`` (resize to cover HxW with the aspect ratio kept, ce
 adapted to H' = T2 H T1^-1).
 """
 
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, List, Optional, Tuple
@@ -75,6 +76,26 @@ def load_pair(entry: Tuple[str, Path, Path, Path], size: Optional[Tuple[int, int
         im2, t2 = fit_to_size(im2, *size)
         h = t2 @ h @ np.linalg.inv(t1)
     return HomographyPair(name, im1, im2, h / h[2, 2])
+
+
+def grey_level_noise(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``image`` with every value moved by -1, 0 or +1 grey level (of 255 for float images), clipped: a change
+    that should not matter, for measuring the pair metrics' own jitter (their noise floor)."""
+    step = rng.integers(-1, 2, image.shape)
+    if np.issubdtype(image.dtype, np.integer):
+        info = np.iinfo(image.dtype)
+        return np.clip(image.astype(np.int64) + step, info.min, info.max).astype(image.dtype)
+    return np.clip(image + step / 255.0, 0.0, 1.0).astype(image.dtype)
+
+
+def noisy_pair(pair: HomographyPair, seed: int) -> HomographyPair:
+    """``pair`` with both images moved by ``grey_level_noise``, seeded by ``seed`` and each image's own bytes: the
+    same image gets the same noise wherever it appears (a reference view shared by sequences, a resumed run)."""
+
+    def noisy(image: np.ndarray) -> np.ndarray:
+        return grey_level_noise(image, np.random.default_rng([seed, zlib.crc32(image.tobytes())]))
+
+    return HomographyPair(pair.name, noisy(pair.image1), noisy(pair.image2), pair.h)
 
 
 def load_pairs(root, size: Optional[Tuple[int, int]] = None) -> Iterator[HomographyPair]:

@@ -23,7 +23,7 @@ from ..core.contract import PLACEMENT_ALIASES, PLACEMENTS, placement_name
 from ..core.errors import ConfigError
 from ..core.io import write_json_atomic
 from .detector_metrics import CORRECTNESS_THRESHOLDS, aggregate, pair_metrics
-from .hpatches import list_pairs, load_pair
+from .hpatches import list_pairs, load_pair, noisy_pair
 
 DEFAULT_SIZE = (480, 640)
 SUBSETS = {"i_": "illumination", "v_": "viewpoint"}
@@ -45,6 +45,7 @@ class HpatchesReport:
     top_k: int
     epsilon: float
     configurations: List[str]
+    grey_noise: Optional[int] = None  # the seed of noisy_pair's -1/0/+1 grey levels, None: the images as they are
     rows: List[Dict] = field(default_factory=list)
     means: Dict[str, Dict[str, float]] = field(default_factory=dict)
     subsets: Dict[str, Dict[str, Dict[str, float]]] = field(default_factory=dict)
@@ -137,6 +138,7 @@ def evaluate_hpatches(
     progress: bool = True,
     model: Optional[str] = None,
     cache=None,
+    grey_noise: Optional[int] = None,
 ) -> HpatchesReport:
     """Score ``sp`` (a SuperPoint pipeline; set max_keypoints=None so that the top-k comes after the
     shared-points filter) on every pair under ``root`` for each placement.
@@ -144,7 +146,8 @@ def evaluate_hpatches(
     One backend run per image serves every placement, and a sequence's reference image is run once (its
     features are reused for every pair of the sequence, and for any other sequence with the same image).
     With ``cache`` (a folder) every pair's row is written there atomically as it is done, and a run that was
-    interrupted takes up where it stopped."""
+    interrupted takes up where it stopped. With ``grey_noise`` (a seed) every image is moved by -1, 0 or +1 grey
+    level first (``noisy_pair``): the same model on such a run against a clean one is the metrics' noise floor."""
     bad = [p for p in placements if PLACEMENT_ALIASES.get(p, p) not in PLACEMENTS]
     placements = list(dict.fromkeys(placement_name(p) for p in placements if p not in bad))
     if not placements or bad:
@@ -169,6 +172,7 @@ def evaluate_hpatches(
         top_k,
         float(epsilon),
         configs,
+        grey_noise,
     )
     cache = _open_cache(
         cache,
@@ -179,6 +183,7 @@ def evaluate_hpatches(
             "size": None if fit is None else list(fit),
             "top_k": top_k,
             "epsilon": epsilon,
+            **({} if grey_noise is None else {"grey_noise": grey_noise}),
         },
     )
     references: Dict[str, dict] = {}
@@ -192,8 +197,10 @@ def evaluate_hpatches(
             rows[index] = _unfinite(json.loads(cached.read_text()))
             continue
         pair = load_pair(entry, fit)
-        size1, size2 = pair.image1.shape[:2], pair.image2.shape[:2]
         key = _image_key(pair.image1)
+        if grey_noise is not None:
+            pair = noisy_pair(pair, grey_noise)
+        size1, size2 = pair.image1.shape[:2], pair.image2.shape[:2]
         if key not in references:
             references = {key: sp.detect_placements(pair.image1, placements)}  # pairs come sequence by sequence
         feats1 = references[key]
@@ -231,7 +238,9 @@ def format_report(report: HpatchesReport, per_pair: bool = True) -> str:
     )
     lines = [
         f"HPatches metrics on {report.root}: {len(report.rows)} pairs, {where}, top-{report.top_k} shared "
-        f"points, eps {report.epsilon:g} px, backend {report.backend}" + (f" ({report.model})" if report.model else "")
+        f"points, eps {report.epsilon:g} px, backend {report.backend}"
+        + (f" ({report.model})" if report.model else "")
+        + ("" if report.grey_noise is None else f", every pixel moved by -1/0/+1 grey level (seed {report.grey_noise})")
     ]
     if per_pair:
         lines.append(

@@ -454,6 +454,7 @@ def cmd_eval_hpatches(args) -> int:
         epsilon=args.epsilon,
         model=str(args.model) if args.model else None,
         cache=args.cache,
+        grey_noise=args.grey_noise,
     )
     print(format_report(report, per_pair=not args.means_only))
     if args.json:
@@ -1004,6 +1005,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--epsilon", type=float, default=3.0, help="correctness distance in pixels (default 3)")
     e.add_argument("--means-only", action="store_true", help="print only the means (the JSON has every pair)")
+    e.add_argument(
+        "--grey-noise",
+        type=int_at_least(0),
+        metavar="SEED",
+        help="move every pixel of both images by -1, 0 or +1 grey level (seeded): compared with a clean run of the "
+        "same model (eval compare), the metrics' own noise floor",
+    )
     e.add_argument(
         "--cache",
         type=Path,

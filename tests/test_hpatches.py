@@ -19,7 +19,7 @@ from superpoint_dpu.evaluation.detector_metrics import (
     visible,
 )
 from superpoint_dpu.evaluation.homography import read_homography, warp_points
-from superpoint_dpu.evaluation.hpatches import list_pairs, load_pair
+from superpoint_dpu.evaluation.hpatches import list_pairs, load_pair, noisy_pair
 from superpoint_dpu.evaluation.hpatches_eval import evaluate_hpatches, format_report, resolve_size
 from superpoint_dpu.runtime.pipeline import Features, SuperPoint
 
@@ -310,3 +310,23 @@ def test_a_reference_runs_once_and_an_interrupted_run_resumes(tmp_path, monkeypa
     assert format_report(resumed) == format_report(full)  # per-pair lines too, NaN where undefined
     with pytest.raises(ConfigError, match="holds rows of another run.*top_k"):
         evaluate_hpatches(_Counting(), root, size=(240, 320), top_k=10, progress=False, cache=tmp_path / "cache")
+
+
+def test_grey_noise_moves_every_image_by_one_level_the_same_way_each_time(tmp_path):
+    root = _sequences(tmp_path)
+    pair = load_pair(list_pairs(root)[0], (240, 320))
+    noisy = noisy_pair(pair, 0)
+    step = noisy.image1.astype(int) - pair.image1.astype(int)
+    assert np.abs(step).max() == 1 and (step != 0).mean() > 0.5 and np.array_equal(noisy.h, pair.h)
+    assert np.array_equal(noisy_pair(pair, 0).image2, noisy.image2)  # seeded by the seed and the image
+    assert not np.array_equal(noisy_pair(pair, 1).image2, noisy.image2)
+    clean = evaluate_hpatches(_Counting(), root, size=(240, 320), progress=False)
+    counting = _Counting()
+    moved = evaluate_hpatches(counting, root, size=(240, 320), progress=False, grey_noise=0, cache=tmp_path / "c")
+    assert counting.calls == 1 + 6 and moved.grey_noise == 0 and "grey level (seed 0)" in format_report(moved)
+    assert [r["pair"] for r in moved.rows] == [r["pair"] for r in clean.rows]
+    assert json.dumps(moved.rows) != json.dumps(clean.rows)  # SIFT sees the noise
+    again = evaluate_hpatches(_Counting(), root, size=(240, 320), progress=False, grey_noise=0, cache=tmp_path / "c")
+    assert json.dumps(again.to_dict()) == json.dumps(moved.to_dict())
+    with pytest.raises(ConfigError, match="holds rows of another run.*grey_noise"):
+        evaluate_hpatches(_Counting(), root, size=(240, 320), progress=False, cache=tmp_path / "c")

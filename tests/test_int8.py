@@ -209,8 +209,8 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
 
 
 def test_fidelity_noise_repeats_perturb_by_one_grey_level(int8_model):
-    from superpoint_dpu.evaluation.fidelity import fidelity, format_report, grey_level_noise, noise_summary
-    from superpoint_dpu.evaluation.hpatches import load_pairs
+    from superpoint_dpu.evaluation.fidelity import fidelity, format_report, noise_summary
+    from superpoint_dpu.evaluation.hpatches import grey_level_noise, load_pairs
 
     pair = list(load_pairs(BOAT, (H, W)))[0]
     noisy = grey_level_noise(pair.image1, np.random.default_rng(0))

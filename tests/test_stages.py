@@ -167,3 +167,18 @@ def test_fidelity_cli_prints_and_writes_the_stage_table(int8_model, tmp_path, ca
     saved = json.loads(out.read_text())
     assert [r["stage"] for r in saved["stages"]["rows"]][-1] == "INT8 model" and saved["stages"]["per_tensor"] == []
     assert saved["stages"]["rows"][-1]["keypoints_kept"] == pytest.approx(saved["keypoints"]["fp32_within_1px"])
+    # the same agreement for the ps-int8 placement, against the two pipelines run here
+    from superpoint_dpu.evaluation.stages import nearest_distances
+    from superpoint_dpu.runtime.backends import OnnxBackend
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+    from superpoint_dpu.runtime.pipeline import SuperPoint
+
+    fp32 = OnnxBackend(int8_model.fp32_model)
+    emulation = EmulationBackend(int8_model.model)
+    image = fit_to_size(read_image(BOAT / "1.png"), *emulation.fixed_size)[0]
+    k32 = SuperPoint(fp32, max_keypoints=1000).detect(image).keypoints
+    k8 = SuperPoint(emulation, max_keypoints=1000, softmax="ps-int8").detect(image).keypoints
+    ps_int8 = saved["keypoints_by_placement"]["ps-int8"]
+    assert ps_int8["fp32_within_1px"] == pytest.approx(np.mean(nearest_distances(k32, k8) <= 1))
+    assert ps_int8["int8_within_3px"] == pytest.approx(np.mean(nearest_distances(k8, k32) <= 3))
+    assert "keypoints (ps-int8): INT8 within 1/3 px" in text
