@@ -152,7 +152,7 @@ def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[
                 )
                 what = f"{label(m)}, `{placement}`" + ("" if reference == "fp32" else " vs `ps`")
                 lines.append(f"| {name} | {what} | " + " | ".join(cells) + f" | {kept} |")
-    return lines
+    return lines if len(lines) > 2 else []
 
 
 def _float_rows(folder: Path, sets, names) -> List[dict]:
