@@ -1,10 +1,10 @@
 """``bench backends``: the backends' frame time side by side at each size, as a ratio to FP32 onnxruntime.
 
-For each input size: FP32 PyTorch, FP32 onnxruntime (the export at that size), and the INT8 emulation of the cached
-default-recipe model re-targeted to that size, in both arithmetics (the float one kept for one release for this
-comparison, and the integer one), all with the same intra-op threads. Each size also says whether the two emulations
-gave the same int8 outputs. Rounds alternate the backends
-(the order rotates every round) so that a drift of the machine's load hits all alike; each round times one frame of
+For each input size: FP32 PyTorch, FP32 onnxruntime (the export at that size), and the INT8 emulation of the
+default INT8 model (quantize/default_model.py) re-targeted to that size, in both arithmetics (the float one kept
+for one release for this comparison, and the integer one), all with the same intra-op threads. Each size also
+says whether the two emulations gave the same int8 outputs. Rounds alternate the backends (the order rotates every
+round) so that a drift of the machine's load hits all alike; each round times one frame of
 each after one untimed warm-up frame, and the table gives medians over the rounds and each one's ratio to FP32
 onnxruntime measured in the same run. The frame is a real image fitted to the size; the backends see the same input.
 """

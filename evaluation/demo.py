@@ -2,8 +2,9 @@
 a printed table and a picture of the matches; FP32 (torch, onnx) and INT8 (DPU emulation, with
 the softmax on the PS and "on the DPU") side by side.
 
-The INT8 model is quantised once, on the bundled TUM frames (never on the evaluated pair), at the
-pair's size, and cached next to the weights."""
+The INT8 model is the default one (quantize/default_model.py): for the default weights the shipped QAT model,
+re-targeted to the pair's size; for other weights PTQ's default recipe, quantised once on the bundled TUM frames
+(never on the evaluated pair). Both are cached."""
 
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -13,7 +14,7 @@ from tqdm import tqdm
 
 from ..core.artifacts import sample_path
 from ..core.io import read_image, write_image_atomic, write_json_atomic
-from ..quantize.ptq import cached_int8_model
+from ..quantize.default_model import default_int8_model
 from ..runtime.matching import match_descriptors
 from ..runtime.pipeline import SuperPoint
 from .drawing import draw_matches
@@ -62,7 +63,7 @@ def run_demo(pair_dir=None, out_dir="out/demo", weights=None, progress: bool = T
         if backend == "int8" and backend not in backends:
             from ..runtime.emulation import EmulationBackend
 
-            backends[backend] = EmulationBackend(cached_int8_model(weights, *size))
+            backends[backend] = EmulationBackend(default_int8_model(weights, *size))
         elif backend not in backends:
             backends[backend] = SuperPoint(backend, weights=weights).backend
         sp = SuperPoint(backends[backend], softmax=softmax)

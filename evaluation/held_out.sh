@@ -140,3 +140,24 @@ for set in real outdoor_v outdoor_i indoor_v; do
       --json "$N/${set}_noise0.json" --cache "$N/cache/${set}_noise0" --backend torch --weights optical --grey-noise 0
 done
 $B eval tables "$N" --bar prec@3=0.02,H@3=0.03 | tee "$N/tables.md"
+
+# 8. H@3 decided on 3x the pairs: the same photographs and seeds with more views each (pairs make draws view k of
+# photograph i from rng([seed, i, k, kind]), so the first views are the files of section 1), FP32 and the INT8
+# models from optical; the real pairs are those of section 6 (a folder of its own)
+M="$O/more_views"
+mkdir -p "$M/pairs" "$M/cache"
+[ -d "$M/pairs/outdoor_v" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$M/pairs/outdoor_v" --per-image 15 --seed 0 --kind viewpoint
+[ -d "$M/pairs/outdoor_i" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$M/pairs/outdoor_i" --per-image 6 --seed 1 --kind illumination
+[ -d "$M/pairs/indoor_v" ] || timed $B pairs make "$S/images/indoor" --out "$M/pairs/indoor_v" --per-image 12 --seed 2 --kind viewpoint
+ln -sf "$O/real_optical.json" "$M/real_fp32.json"
+for name in ptqopt qatopt; do ln -sf "$P/real_${name}.json" "$M/real_${name}.json"; done
+for set in outdoor_v outdoor_i indoor_v; do
+  [ -f "$M/${set}_fp32.json" ] || timed $B eval hpatches "$M/pairs/$set" --size 480x640 --means-only \
+      --json "$M/${set}_fp32.json" --cache "$M/cache/${set}_fp32" --backend torch --weights optical
+  for name in ptqopt qatopt; do
+    [ -f "$M/${set}_${name}.json" ] || timed $B eval hpatches "$M/pairs/$set" --size 480x640 --means-only \
+        --json "$M/${set}_${name}.json" --cache "$M/cache/${set}_${name}" --backend int8 --model "${OPT[$name]}" \
+        --softmax ps ps-int8
+  done
+done
+$B eval tables "$M" --bar prec@3=0.02,H@3=0.03 | tee "$M/tables.md"

@@ -46,6 +46,8 @@ class HpatchesReport:
     epsilon: float
     configurations: List[str]
     grey_noise: Optional[int] = None  # the seed of noisy_pair's -1/0/+1 grey levels, None: the images as they are
+    weights: Optional[str] = None  # the SHA-256 of the float weights the backend ran; None: a model file or an anchor
+    detection: Optional[Dict[str, float]] = None  # the pipeline's threshold, nms_radius and border; None: an anchor
     rows: List[Dict] = field(default_factory=list)
     means: Dict[str, Dict[str, float]] = field(default_factory=dict)
     subsets: Dict[str, Dict[str, Dict[str, float]]] = field(default_factory=dict)
@@ -139,6 +141,7 @@ def evaluate_hpatches(
     model: Optional[str] = None,
     cache=None,
     grey_noise: Optional[int] = None,
+    weights: Optional[str] = None,
 ) -> HpatchesReport:
     """Score ``sp`` (a SuperPoint pipeline; set max_keypoints=None so that the top-k comes after the
     shared-points filter) on every pair under ``root`` for each placement.
@@ -147,7 +150,10 @@ def evaluate_hpatches(
     features are reused for every pair of the sequence, and for any other sequence with the same image).
     With ``cache`` (a folder) every pair's row is written there atomically as it is done, and a run that was
     interrupted takes up where it stopped. With ``grey_noise`` (a seed) every image is moved by -1, 0 or +1 grey
-    level first (``noisy_pair``): the same model on such a run against a clean one is the metrics' noise floor."""
+    level first (``noisy_pair``): the same model on such a run against a clean one is the metrics' noise floor.
+    ``weights`` (the SHA-256 of the float weights a torch or onnx backend runs, where no ``model`` names what ran)
+    goes into the report and the cache settings, so that a cache never serves rows of other weights; so do the
+    pipeline's detection threshold, NMS radius and border."""
     bad = [p for p in placements if PLACEMENT_ALIASES.get(p, p) not in PLACEMENTS]
     placements = list(dict.fromkeys(placement_name(p) for p in placements if p not in bad))
     if not placements or bad:
@@ -162,6 +168,8 @@ def evaluate_hpatches(
         configs = [f"{backend} {p}" for p in placements]
     else:  # an anchor detector (evaluation/anchors.py): one configuration, named after it
         placements, configs = placements[:1], [backend]
+    config = getattr(sp, "config", None)
+    detection = None if config is None else {k: getattr(config, k) for k in ("threshold", "nms_radius", "border")}
     entries = list_pairs(root)
     report = HpatchesReport(
         str(root),
@@ -173,6 +181,8 @@ def evaluate_hpatches(
         float(epsilon),
         configs,
         grey_noise,
+        weights,
+        detection,
     )
     cache = _open_cache(
         cache,
@@ -184,6 +194,8 @@ def evaluate_hpatches(
             "top_k": top_k,
             "epsilon": epsilon,
             **({} if grey_noise is None else {"grey_noise": grey_noise}),
+            **({} if weights is None else {"weights": weights}),
+            **({} if detection is None else {"detection": detection}),
         },
     )
     references: Dict[str, dict] = {}

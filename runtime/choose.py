@@ -59,8 +59,8 @@ def choose_backend(
     """The DPU backend on a board (``xmodel``, else $SUPERPOINT_DPU_XMODEL, else ./superpoint_kv260.xmodel), else
     the INT8 emulation of ``int8_model`` given as a path, else of $SUPERPOINT_DPU_INT8, else of the path that
     ``int8_model`` given as a function ``(weights, height, width) -> path`` returns on a PC (e.g.
-    ``superpoint_dpu.quantize.ptq.cached_int8_model``: the default
-    recipe, quantised once and cached). On the board every pre-check of DpuBackend applies."""
+    ``superpoint_dpu.quantize.default_model.default_int8_model``: the shipped QAT model of the default weights,
+    or the PTQ default recipe quantised once, cached). On the board every pre-check of DpuBackend applies."""
     on_board, what = board_present()
     if on_board:
         from .dpu import DpuBackend
@@ -83,7 +83,7 @@ def choose_backend(
         raise ConfigError(
             f"not on a board ({what}) and no INT8 model for the emulation: set ${INT8_ENV}, or pass "
             "int8_model= a QDQ model made by `superpoint-dpu quantize` (or "
-            "superpoint_dpu.quantize.ptq.cached_int8_model, which makes one)"
+            "superpoint_dpu.quantize.default_model.default_int8_model, which finds or makes one)"
         )
     if callable(model):
         try:

@@ -60,7 +60,8 @@ def _detector_options(parser: argparse.ArgumentParser) -> None:
         "--model",
         type=input_file,
         help="ONNX model for --backend onnx (default: export the weights), INT8 QDQ model for --backend int8 "
-        "(default: the cached default-recipe model), .xmodel for --backend dpu",
+        "(default: the shipped QAT model of the optical weights, PTQ's default recipe for other weights), "
+        ".xmodel for --backend dpu",
     )
     _weights_option(parser)
     parser.add_argument(
@@ -92,16 +93,22 @@ def _detector_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _default_int8_model(args, size, how: str = "") -> None:
-    """--backend int8 without --model: the cached default-recipe model at ``size`` (H, W; cropped to multiples of
-    8), the one rule of every command that runs the emulation."""
+    """--backend int8 without --model: the default INT8 model at ``size`` (H, W; cropped to multiples of 8), the
+    one rule of every command that runs the emulation (quantize/default_model.py)."""
     if args.backend != "int8" or args.model is not None:
         return
     from .core.contract import CELL
-    from .quantize.ptq import cached_int8_model
+    from .quantize.default_model import default_int8_model, shipped_int8_model
 
     height, width = (d - d % CELL for d in size)
-    args.model = cached_int8_model(args.weights, height, width)
-    print(f"INT8 model: {args.model} (the default recipe, quantised once on the bundled TUM frames, cached{how})")
+    shipped = shipped_int8_model(args.weights)
+    args.model = default_int8_model(args.weights, height, width)
+    what = (
+        f"the shipped QAT model {shipped.name}, re-targeted to {height}x{width}"
+        if shipped is not None
+        else "the PTQ default recipe, quantised once on the bundled TUM frames"
+    )
+    print(f"INT8 model: {args.model} ({what}, cached{how})")
 
 
 def _pipeline(args, descriptors: bool = True, softmax: Optional[str] = None):
@@ -259,11 +266,11 @@ def cmd_bench_backends(args) -> int:
     from .core.io import write_json_atomic
     from .evaluation.bench_backends import format_table, run_backends_bench
     from .evaluation.softmax_bench import PAPER_SIZES
-    from .quantize.ptq import cached_int8_model
+    from .quantize.default_model import default_int8_model
 
     sizes = args.sizes or [(h - h % 8, w - w % 8) for h, w, _ in PAPER_SIZES]
     image = args.image or sorted(sample_path("tum_fr2_desk").glob("*.png"))[0]
-    model = args.model or cached_int8_model(args.weights, 480, 640)
+    model = args.model or default_int8_model(args.weights, 480, 640)
     bench = run_backends_bench(sizes, image, model, args.weights, args.threads, args.rounds)
     print(format_table(bench))
     if args.json:
@@ -445,6 +452,12 @@ def cmd_eval_hpatches(args) -> int:
         sp = OpenCvDetector(args.detector, args.max_keypoints or None)
     else:
         sp = _pipeline(args, softmax=placements[0])
+    weights = None
+    if not args.detector and args.model is None and args.backend in ("torch", "onnx"):
+        from .core.artifacts import sha256_of
+        from .models.weights import resolve_weights
+
+        weights = sha256_of(resolve_weights(args.weights)[0])
     report = evaluate_hpatches(
         sp,
         args.pairs,
@@ -455,6 +468,7 @@ def cmd_eval_hpatches(args) -> int:
         model=str(args.model) if args.model else None,
         cache=args.cache,
         grey_noise=args.grey_noise,
+        weights=weights,
     )
     print(format_report(report, per_pair=not args.means_only))
     if args.json:
@@ -1129,7 +1143,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--sizes", type=size, nargs="+", help="HxW input sizes (default: the paper's six, cropped to multiples of 8)"
     )
     b.add_argument("--image", type=input_file, help="a real image fitted to each size (default: a bundled TUM frame)")
-    b.add_argument("--model", type=input_file, help="the INT8 QDQ model (default: the cached default-recipe one)")
+    b.add_argument("--model", type=input_file, help="the INT8 QDQ model (default: that of --backend int8)")
     _weights_option(b)
     b.add_argument("--threads", type=int_at_least(1), help="intra-op threads of every backend (default: all cores)")
     b.add_argument("--rounds", type=int_at_least(1), default=5, help="alternating rounds")

@@ -230,15 +230,15 @@ def test_notebook_02_runs_the_small_sizes_off_the_board_and_says_so(monkeypatch)
     assert len(bench_plan(Choice(), settings())[0]["sizes"]) == 6
 
 
-@requires("torch", "onnxruntime", "quark")
-def test_detect_int8_without_a_model_uses_the_cached_default_and_says_which(capsys, tmp_path):
+@requires("torch", "onnx", "onnxruntime")
+def test_detect_int8_without_a_model_uses_the_shipped_default_and_says_which(capsys, tmp_path):
     import cv2
 
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), cv2.resize(cv2.imread(str(TUM[0])), (160, 120)))
     assert main(["detect", str(small), "--backend", "int8"]) == 0
     out = capsys.readouterr().out
-    assert "INT8 model: " in out and "120x160_int8.onnx (the default recipe" in out and "keypoints (int8" in out
+    assert "INT8 model: " in out and "-as-120x160.onnx (the shipped QAT model" in out and "keypoints (int8" in out
 
 
 @requires("torch")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import BOAT
 
+from superpoint_dpu.core.contract import PostprocessConfig
 from superpoint_dpu.core.errors import ConfigError
 from superpoint_dpu.core.io import read_image
 from superpoint_dpu.evaluation.detector_metrics import (
@@ -310,6 +311,12 @@ def test_a_reference_runs_once_and_an_interrupted_run_resumes(tmp_path, monkeypa
     assert format_report(resumed) == format_report(full)  # per-pair lines too, NaN where undefined
     with pytest.raises(ConfigError, match="holds rows of another run.*top_k"):
         evaluate_hpatches(_Counting(), root, size=(240, 320), top_k=10, progress=False, cache=tmp_path / "cache")
+    with pytest.raises(ConfigError, match="holds rows of another run.*weights"):  # same backend, other weights
+        evaluate_hpatches(_Counting(), root, size=(240, 320), weights="0" * 64, cache=tmp_path / "cache")
+    other = _Counting()
+    other.config = PostprocessConfig(threshold=0.02)  # a pipeline's detection settings, here another threshold
+    with pytest.raises(ConfigError, match="holds rows of another run.*detection"):
+        evaluate_hpatches(other, root, size=(240, 320), cache=tmp_path / "cache")
 
 
 def test_grey_noise_moves_every_image_by_one_level_the_same_way_each_time(tmp_path):

@@ -18,10 +18,10 @@ def main() -> int:
 
     from superpoint_dpu.core.io import write_text_atomic
     from superpoint_dpu.evaluation.notebooks import QUICK_ENV, expected_output
-    from superpoint_dpu.quantize.ptq import cached_int8_model
+    from superpoint_dpu.quantize.default_model import default_int8_model
 
     os.environ[QUICK_ENV] = "1"
-    os.environ.setdefault("SUPERPOINT_DPU_INT8", str(cached_int8_model(None, 120, 160)))
+    os.environ.setdefault("SUPERPOINT_DPU_INT8", str(default_int8_model(None, 120, 160)))
     os.environ["MPLBACKEND"] = "module://matplotlib_inline.backend_inline"
     os.environ["PATH"] = str(Path(sys.executable).parent) + os.pathsep + os.environ.get("PATH", "")
     for path in sorted((ROOT / "notebooks").glob("*.ipynb")):

@@ -58,11 +58,11 @@ def main(out: Path) -> int:
     sys.path.insert(0, str(TESTS))
     from xmodel_factory import write_superpoint_xmodel
 
-    from superpoint_dpu.quantize.ptq import cached_int8_model
+    from superpoint_dpu.quantize.default_model import default_int8_model
     from superpoint_dpu.runtime.emulation import EmulationBackend
 
     out.mkdir(parents=True, exist_ok=True)
-    model = Path(cached_int8_model(None, *SIZE))
+    model = Path(default_int8_model(None, *SIZE))
     (out / "superpoint_int8.onnx").write_bytes(model.read_bytes())
     emu = EmulationBackend(model)
     write_superpoint_xmodel(
