@@ -45,6 +45,8 @@ LABELS = {
     "qatopt": "QAT INT8 from `optical`, fidelity, 175 steps on crops",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
+    "qatship": "the shipped QAT model (the default of `--backend int8`), re-targeted",
+    "ptq240": "PTQ from `optical`, calibrated at 240x320",
 }
 MEANS = (
     ("keypoints", "kp", ".0f"),

@@ -1,7 +1,8 @@
 #!/bin/bash
 # The held-out evaluation of docs/HELD_OUT.md, end to end: the pair sets, every model, every run, then the tables.
 # Usage, from the repository root: bash evaluation/held_out.sh SHARED_DATA OUT
-#   (e.g. ../shared/data out/held_out; about 5 h on 2 cores; SUPERPOINT_DPU=.venv/bin/superpoint-dpu outside the venv)
+#   (e.g. ../shared/data out/held_out; about 7 h on 2 cores; outside the venv: SUPERPOINT_DPU=.venv/bin/superpoint-dpu
+#   PYTHON=.venv/bin/python)
 # Every step is skipped when its output exists and every eval resumes from its cache, so a stopped run goes on.
 set -euo pipefail
 S=$(realpath "${1:?the shared data folder (images/, homography/, tum/, icl_nuim/, kitti/)}")
@@ -161,3 +162,18 @@ for set in outdoor_v outdoor_i indoor_v; do
   done
 done
 $B eval tables "$M" --bar prec@3=0.02,H@3=0.03 | tee "$M/tables.md"
+
+# 9. the shipped INT8 model at another size: the 852 pairs at 240x320, FP32, the default of --backend int8 (the
+# shipped QAT model re-targeted) and PTQ from optical calibrated at that size (a folder of its own)
+T="$O/at_240x320"
+mkdir -p "$T/cache"
+PTQ240=$(${PYTHON:-python} -c "from superpoint_dpu.quantize.ptq import cached_int8_model as c; print(c('optical', 240, 320))")
+for set in real outdoor_v outdoor_i indoor_v; do
+  small() { local name=$1; shift
+    [ -f "$T/${set}_${name}.json" ] || timed $B eval hpatches "${SETS[$set]}" --size 240x320 --means-only \
+        --json "$T/${set}_${name}.json" --cache "$T/cache/${set}_${name}" "$@"; }
+  small fp32 --backend torch --weights optical
+  small qatship --backend int8 --softmax ps ps-int8
+  small ptq240 --backend int8 --model "$PTQ240" --softmax ps ps-int8
+done
+$B eval tables "$T" --bar prec@3=0.02,H@3=0.03 | tee "$T/tables.md"
