@@ -42,7 +42,7 @@ $(STAMP): pyproject.toml constraints.txt
 	@echo "setting up $(VENV) (the first time takes a few minutes: PyTorch, onnxruntime, amd-quark)"
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --progress-bar on -c constraints.txt -e ".[host,eval,qat,dev]"
+	$(BIN)/python -m pip install --progress-bar on -c constraints.txt -e ".[host,eval,qat,fast,dev]"
 	touch $(STAMP)
 
 clean:

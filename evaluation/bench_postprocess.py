@@ -5,6 +5,8 @@ implementation choices (evaluation/original_like.py: the baseline the speed-ups 
 ``SuperPointFrontend`` of a user's own ``demo_superpoint.py`` when given (``original``), by the clarity reference
 of the tests (runtime/reference.py, float64 with a Python loop per point), and by ``ps`` and ``ps-sparse``, in
 alternating rounds so that machine noise hits all alike; medians after warm-up, single-threaded OpenCV and torch.
+Where numba is installed, ``ps`` and ``ps-sparse`` run the compiled kernels, and the numpy path of each is timed
+beside them ("ps (numpy)", "ps-sparse (numpy)").
 """
 
 import statistics
@@ -18,6 +20,7 @@ from tqdm import tqdm
 
 from ..core.contract import PostprocessConfig
 from ..core.tensors import dequantize
+from ..runtime.compiled import kernels
 from ..runtime.postprocess import postprocess
 from ..runtime.reference import reference_postprocess
 from .original_like import chw, load_original, original_like
@@ -38,6 +41,7 @@ class BenchResult:
     identical: Dict[str, bool]
     speedup_vs_original: Dict[str, float]
     same_keypoints_as_original: Dict[str, str]
+    path: str
 
     def to_dict(self):
         return asdict(self)
@@ -82,16 +86,22 @@ def run_bench(
     semi, desc = (dequantize(outputs[r], fix_points.get(r)) for r in ("semi", "desc"))
     semi_chw, desc_chw = chw(semi[0]), chw(desc[0], normalise=True)  # the original network's output, untimed
     configs = {m: PostprocessConfig(softmax=m, max_keypoints=max_keypoints) for m in ("ps", "ps-sparse")}
+    jit = kernels()
+    variants = {m: (m, None) for m in configs}
+    if jit is not None:
+        variants.update({f"{m} (numpy)": (m, False) for m in configs})
     runs = {
         "original's choices": lambda: original_like(semi_chw, desc_chw),
         "reference": lambda: reference_postprocess(semi[0], desc[0], max_keypoints=max_keypoints),
-        "ps": lambda: postprocess(outputs, fix_points, configs["ps"]),
-        "ps-sparse": lambda: postprocess(outputs, fix_points, configs["ps-sparse"]),
     }
+    for name, (mode, compiled) in variants.items():
+        runs[name] = lambda mode=mode, compiled=compiled: postprocess(
+            outputs, fix_points, configs[mode], compiled=compiled
+        )
     if original is not None:
         runs["original"] = load_original(original, semi[0], desc[0])
     times: Dict[str, List[float]] = {k: [] for k in runs}
-    stages: Dict[str, Dict[str, List[float]]] = {"ps": {}, "ps-sparse": {}}
+    stages: Dict[str, Dict[str, List[float]]] = {name: {} for name in variants}
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     torch_threads = _torch_threads(1)
@@ -111,24 +121,25 @@ def run_bench(
         cv2.setNumThreads(threads)
         _torch_threads(torch_threads)
     ref = runs["reference"]()
-    dets = {m: runs[m]() for m in configs}
+    dets = {name: runs[name]() for name in variants}
     identical = {
-        m: bool(
+        name: bool(
             np.array_equal(d.keypoints, ref[0])
             and np.allclose(d.scores, ref[1], rtol=1e-5, atol=1e-7)
             and np.allclose(d.descriptors, ref[2], atol=1e-5)
         )
-        for m, d in dets.items()
+        for name, d in dets.items()
     }
-    identical["ps-sparse == ps"] = bool(
-        np.array_equal(dets["ps"].keypoints, dets["ps-sparse"].keypoints)
-        and np.array_equal(dets["ps"].scores, dets["ps-sparse"].scores)
-    )
+    pairs = [("ps-sparse", "ps")] + [(f"{m} (numpy)", m) for m in configs if jit is not None]
+    for a, b in pairs:
+        identical[f"{a} == {b}"] = bool(
+            np.array_equal(dets[a].keypoints, dets[b].keypoints) and np.array_equal(dets[a].scores, dets[b].scores)
+        )
     median = {k: 1e3 * statistics.median(v) for k, v in times.items()}
     baselines = {"original's choices": runs["original's choices"]()[0]}
     if original is not None:
         baselines["original"] = runs["original"]()[0][:2].T.astype(np.float32)
-    same = {f"{m} vs {b}": _same_points(dets[m].keypoints, kp) for m in configs for b, kp in baselines.items()}
+    same = {f"{m} vs {b}": _same_points(dets[m].keypoints, kp) for m in variants for b, kp in baselines.items()}
     return BenchResult(
         image=image_name,
         tensors=str(outputs["semi"].dtype),
@@ -139,11 +150,21 @@ def run_bench(
         cells_evaluated=dets["ps-sparse"].cells_evaluated,
         median_ms=median,
         stage_ms={m: {s: 1e3 * statistics.median(v) for s, v in st.items()} for m, st in stages.items()},
-        speedup={m: median["original's choices"] / median[m] for m in configs},
+        speedup={m: median["original's choices"] / median[m] for m in variants},
         identical=identical,
-        speedup_vs_original={m: median["original"] / median[m] for m in configs} if original is not None else {},
+        speedup_vs_original={m: median["original"] / median[m] for m in variants} if original is not None else {},
         same_keypoints_as_original=same,
+        path=_path(jit),
     )
+
+
+def _path(jit) -> str:
+    """Which post-processing ``ps`` and ``ps-sparse`` ran."""
+    if jit is None:
+        return "numpy and OpenCV (numba not installed, or SUPERPOINT_DPU_JIT=0)"
+    import numba
+
+    return f"compiled kernels (numba {numba.__version__}); the numpy path beside them as '(numpy)'"
 
 
 def _torch_threads(count):
@@ -170,12 +191,13 @@ def format_table(result: BenchResult) -> str:
     lines = [
         f"post-processing of {result.tensors} heads at {result.height}x{result.width}, {result.keypoints} keypoints, "
         f"median of {result.repeats} runs ({result.image}); speed-up against the original demo's choices",
+        f"ps and ps-sparse: {result.path}",
         f"{'implementation':<20} {'median ms':>10} {'speed-up':>9}  softmax / nms / descriptors ms",
     ]
     for name in ("original", "original's choices", "reference"):
         if name in result.median_ms:
             lines.append(f"{name:<20} {result.median_ms[name]:>10.2f} {base / result.median_ms[name]:>8.1f}x")
-    for m in ("ps", "ps-sparse"):
+    for m in result.stage_ms:
         st = result.stage_ms[m]
         versus = f"; {result.speedup_vs_original[m]:.1f}x the real original" if m in result.speedup_vs_original else ""
         lines.append(

@@ -98,7 +98,7 @@ def original_like(
         grid = grid.transpose(0, 1).contiguous().view(1, 1, -1, 2).float()
         with torch.no_grad():
             sampled = (
-                torch.nn.functional.grid_sample(torch.from_numpy(coarse)[None], grid)
+                torch.nn.functional.grid_sample(torch.from_numpy(coarse)[None], grid, align_corners=False)
                 .numpy()
                 .reshape(coarse.shape[0], -1)
             )

@@ -53,9 +53,14 @@ def softmax_columns(logits: np.ndarray, shift: bool = True) -> np.ndarray:
         raise ValueError("softmax_columns needs a C-contiguous array")
     if shift:
         logits -= logits.max(axis=0)
-    cv2.exp(logits, logits)  # element-wise like np.exp (same value for a cell wherever it sits), 2x faster
-    points = logits[:DUSTBIN]
-    points *= np.float32(1.0) / logits.sum(axis=0)
+    exps = cv2.exp(logits, logits)  # element-wise like np.exp (same value for a cell wherever it sits), 2x faster
+    if exps.shape[1] == 1:
+        # One column is contiguous along axis 0, where numpy's sum goes pairwise; accumulate keeps row by row.
+        total = np.add.accumulate(exps, axis=0)[-1]
+    else:
+        total = exps.sum(axis=0)
+    points = exps[:DUSTBIN]
+    points *= np.float32(1.0) / total
     return points
 
 
@@ -72,7 +77,8 @@ def needs_shift(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int])
     return not (float(cell_max.max()) * scale <= _EXP_SAFE and float(cell_max.min()) * scale >= -_EXP_SAFE)
 
 
-def _survivors(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
+def survivors(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
+    """Indices of the cells whose best position (``best``) can reach ``threshold`` against their ``dustbin``."""
     margin = logit_margin(threshold)
     if best.dtype == np.int8:
         bound = math.ceil(margin * 2.0**fix_point - 1e-6)
@@ -83,7 +89,7 @@ def _survivors(best: np.ndarray, dustbin: np.ndarray, fix_point: Optional[int], 
 
 def surviving_cells(logits: np.ndarray, fix_point: Optional[int], threshold: float) -> np.ndarray:
     """Indices of the cells of channel-major logits [65, K] (int8 or float) that can reach threshold."""
-    return _survivors(logits[:DUSTBIN].max(axis=0), logits[DUSTBIN], fix_point, threshold)
+    return survivors(logits[:DUSTBIN].max(axis=0), logits[DUSTBIN], fix_point, threshold)
 
 
 def _to_float(logits: np.ndarray, fix_point: Optional[int], owned: bool) -> np.ndarray:
@@ -106,9 +112,19 @@ def cell_probabilities(
     best, dustbin = logits[:DUSTBIN].max(axis=0), logits[DUSTBIN]
     shift = needs_shift(best, dustbin, fix_point)
     if sparse:
-        cells = _survivors(best, dustbin, fix_point, threshold)
+        cells = survivors(best, dustbin, fix_point, threshold)
         # gather whole NHWC rows (contiguous) and transpose them, instead of a strided column gather
         rows = _to_float(channel_major(semi[cells]), fix_point, owned=True)
         return cells, softmax_columns(rows, shift)
     owned = not np.shares_memory(logits, semi)
     return np.arange(logits.shape[1]), softmax_columns(_to_float(logits, fix_point, owned), shift)
+
+
+def model_probabilities(semi: np.ndarray, recipe) -> Tuple[np.ndarray, np.ndarray]:
+    """(cells, probs [K, 65] float32, NHWC rows) of placement ps-int8: the model's own softmax recipe on NHWC int8
+    ``semi`` [1, Hc, Wc, 65], scaled by its output fix point."""
+    prob = recipe(semi)[0]
+    probs = prob.reshape(-1, prob.shape[-1]).astype(np.float32)
+    if recipe.fix_point_out is not None:
+        probs *= np.float32(2.0**-recipe.fix_point_out)
+    return np.arange(probs.shape[0]), probs

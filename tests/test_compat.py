@@ -27,16 +27,18 @@ def test_docker_side_code_parses_on_python_3_7():
 
 
 BOARD_SIDE = ("runtime", "compile", "overlays", "evaluation")
-HEAVY = ("torch", "onnx", "onnxruntime", "matplotlib", "evo", "brevitas", "onnxruntime.quantization")
+HEAVY = ("torch", "onnx", "onnxruntime", "matplotlib", "evo", "brevitas", "onnxruntime.quantization", "numba")
+COMPILED = {"kernels"}  # runtime/kernels.py is numba itself, imported only by runtime.compiled.kernels()
 
 
 def test_board_side_modules_import_nothing_heavy():
-    """Every module the board may load imports numpy/OpenCV/protobuf only; the rest is imported where used."""
+    """Every module the board may load imports numpy/OpenCV/protobuf only; the rest is imported where used (numba
+    too: the compiled post-processing is optional)."""
     modules = [
         f"superpoint_dpu.{folder}.{path.stem}"
         for folder in BOARD_SIDE
         for path in sorted((ROOT / folder).glob("*.py"))
-        if path.stem != "__init__"
+        if path.stem != "__init__" and path.stem not in COMPILED
     ]
     from conftest import heavy_imports
 

@@ -12,14 +12,15 @@ from superpoint_dpu.runtime.reference import (
 from superpoint_dpu.runtime.softmax import cell_probabilities
 
 
+@pytest.mark.parametrize("compiled", [False, None])  # the numpy path, and the kernels where numba is installed
 @pytest.mark.parametrize("max_keypoints", [1000, 50, None])
-def test_whole_postprocess_equals_reference(real_outputs, max_keypoints):
+def test_whole_postprocess_equals_reference(real_outputs, max_keypoints, compiled):
     for out in real_outputs:
         ref_kp, ref_scores, ref_desc = reference_postprocess(
             out["semi"][0], out["desc"][0], max_keypoints=max_keypoints
         )
         for mode in ("ps", "ps-sparse"):
-            det = postprocess(out, {}, PostprocessConfig(softmax=mode, max_keypoints=max_keypoints))
+            det = postprocess(out, {}, PostprocessConfig(softmax=mode, max_keypoints=max_keypoints), compiled=compiled)
             np.testing.assert_array_equal(det.keypoints, ref_kp)
             np.testing.assert_allclose(det.scores, ref_scores, rtol=2e-6)
             np.testing.assert_allclose(det.descriptors, ref_desc, atol=2e-6)
