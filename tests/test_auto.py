@@ -50,7 +50,10 @@ def test_a_new_image_size_is_probed_again(real_outputs):
     assert "200x296" in sp.notes[-1] and "chose ps-sparse" in sp.notes[-1]
 
 
-def test_when_the_ps_is_the_bottleneck_auto_takes_the_fastest_placement_that_keeps_the_matches(real_outputs):
+def test_when_the_ps_is_the_bottleneck_auto_takes_the_fastest_placement_that_keeps_the_matches(
+    real_outputs, monkeypatch
+):
+    monkeypatch.setenv("SUPERPOINT_DPU_JIT", "0")  # the numpy path: the compiled one hides behind preprocessing
     backend = PacedBackend(GoldenInt8Backend(real_outputs[:2]), 1e-5)
     sp = SuperPoint(backend, softmax="auto", threshold=5e-4, max_keypoints=None)  # ~500 points: a heavy PS stage
     sp.auto.probe_frames = 15  # medians robust to a loaded machine

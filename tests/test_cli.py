@@ -9,6 +9,7 @@ import pytest
 from conftest import BOAT, TUM, requires
 
 from superpoint_dpu.cli import main
+from superpoint_dpu.runtime.compiled import kernels
 
 
 def test_weights_command(capsys, weights_path):
@@ -118,7 +119,8 @@ def test_bench_postprocess_runs_and_reports_ratios(tmp_path, capsys):
         == 0
     )
     data = json.loads(out_json.read_text())
-    assert set(data["speedup"]) == {"ps", "ps-sparse"} and all(data["identical"].values())
+    numpy = {"ps (numpy)", "ps-sparse (numpy)"} if kernels() is not None else set()
+    assert set(data["speedup"]) == {"ps", "ps-sparse"} | numpy and all(data["identical"].values())
 
 
 @pytest.mark.parametrize(
