@@ -582,6 +582,7 @@ def cmd_qat(args) -> int:
         objective=args.objective,
         distill=args.distill,
         count_weight=args.count_weight,
+        photometric=args.photometric,
         seed=args.seed,
         device=args.device,
     )
@@ -895,6 +896,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="fidelity objective: weight of the per-image point-count term (default 0)",
+    )
+    p.add_argument(
+        "--photometric",
+        action="store_true",
+        help="change each view's brightness, contrast, noise, shade and blur as SuperPoint's training does "
+        "(quantize/qat/photometric.py); the teacher sees the same views",
     )
     p.add_argument(
         "--export-size", type=_size, default=(480, 640), help="export the trained model at HxW (default 480x640)"

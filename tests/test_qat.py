@@ -442,3 +442,23 @@ def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
     assert main([*fidelity, "--batch", "1", "--export-size", "48x64"]) == 0
     assert not (tmp_path / "fid" / "labels").exists()  # the fidelity objective needs no labels
     assert EmulationBackend(tmp_path / "fid" / "export" / "superpoint_qat_int8_48x64.onnx").layers
+
+
+def test_photometric_views_change_the_light_not_the_geometry(images, plain_labels):
+    """Each view gets its own photometric change (seeded), in [0, 1]; the warps and targets stay as without it."""
+    from superpoint_dpu.quantize.qat.photometric import augment
+
+    image = images.images[0]
+    a, b = augment(image, np.random.default_rng(3)), augment(image, np.random.default_rng(3))
+    np.testing.assert_array_equal(a, b)
+    assert a.dtype == np.float32 and a.shape == image.shape and 0.0 <= a.min() and a.max() <= 1.0
+    assert np.abs(a - image).mean() > 0.01
+    warp = AdaptationConfig(**qat.QatConfig(size=SIZE).warp)
+    labels = plain_labels
+    plain = qat.make_batch(images.images, labels, [0, 1], [np.random.default_rng(s) for s in (0, 1)], warp)
+    lit = qat.make_batch(
+        images.images, labels, [0, 1], [np.random.default_rng(s) for s in (0, 1)], warp, photometric=True
+    )
+    for key in ("h", "valid", "target", "target_warped"):
+        np.testing.assert_array_equal(plain[key], lit[key])
+    assert not np.array_equal(plain["image"], lit["image"]) and not np.array_equal(plain["warped"], lit["warped"])

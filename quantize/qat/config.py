@@ -29,6 +29,7 @@ class QatConfig:
     heatmap_weight: float = 1.0  # "fidelity" only: weight of the log-heatmap term around the threshold
     count_weight: float = 0.0  # "fidelity" only: weight of the per-image point-count term
     descriptor_weight: float = 1.0
+    photometric: bool = False  # each view photometrically changed as in SuperPoint's training (qat/photometric.py)
     positive_margin: float = 1.0
     negative_margin: float = 0.2
     calibration_images: int = 4

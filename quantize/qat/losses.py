@@ -12,6 +12,7 @@ import numpy as np
 
 from ...core.contract import DEFAULT_THRESHOLD
 from .config import QatConfig
+from .photometric import augment
 
 
 def cell_targets(keypoints: np.ndarray, scores: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -27,13 +28,16 @@ def cell_targets(keypoints: np.ndarray, scores: np.ndarray, height: int, width: 
     return target
 
 
-def make_batch(images: np.ndarray, labels, indices: Sequence[int], rng, warp_config, crop=None):
+def make_batch(
+    images: np.ndarray, labels, indices: Sequence[int], rng, warp_config, crop=None, photometric: bool = False
+):
     """Image, warp, their 65-way targets, the warp's valid cells and H for each index (numpy).
 
     ``rng``: one generator for all the warps, or one per index (training keys each image's warp by its step and
     slot, quantize/qat/distributed.py). With ``labels`` None (the "fidelity" objective) the targets are left out.
     ``crop`` (H, W): a random window of each image, at a multiple of 8 so that the 8x8 cells stay where they are in
-    the whole image: the network sees the content at the scale it runs at.
+    the whole image: the network sees the content at the scale it runs at. ``photometric``: each view then gets
+    its own photometric change (quantize/qat/photometric.py), drawn after the warp from the same generator.
     """
     import cv2
 
@@ -55,6 +59,8 @@ def make_batch(images: np.ndarray, labels, indices: Sequence[int], rng, warp_con
             cv2.warpPerspective(ones, h, (width, height), flags=cv2.INTER_NEAREST), np.ones((7, 7), np.uint8)
         )
         cells = valid.reshape(height // 8, 8, width // 8, 8).mean(axis=(1, 3)) > 0.99
+        if photometric:
+            image, warped = augment(image, r), augment(warped, r)
         out["image"].append(image)
         out["warped"].append(warped)
         out["valid"].append(cells)

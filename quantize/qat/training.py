@@ -50,7 +50,7 @@ def step_batch(images: np.ndarray, labels, step: int, config: QatConfig, ranks, 
     """This rank's share of the global batch of ``step``: its images and their warps depend on the step alone."""
     indices = distributed.shard(len(images), config.batch, step, config.seed, ranks)
     rngs = [distributed.warp_rng(config.seed, step, slot) for slot in distributed.slots(config.batch, ranks)]
-    return make_batch(images, labels, indices, rngs, warp, crop=config.size)
+    return make_batch(images, labels, indices, rngs, warp, crop=config.size, photometric=config.photometric)
 
 
 def train(

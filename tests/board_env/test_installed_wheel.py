@@ -64,13 +64,15 @@ def test_every_board_side_module_imports_without_the_host_packages():
         f"superpoint_dpu.{folder}.{p.stem}"
         for folder in BOARD_SIDE
         for p in sorted((root / folder).glob("*.py"))
-        if p.stem != "__init__"
+        if p.stem not in ("__init__", "kernels")  # runtime/kernels.py is numba code, loaded only where numba is
     ]
     code = (
         "import importlib, sys\n"
         f"for name in {modules!r}:\n"
         "    importlib.import_module(name)\n"
-        "print(','.join(sorted(m for m in ('matplotlib', 'evo', 'scipy', 'pandas') if m in sys.modules)))"
+        "from superpoint_dpu.runtime.compiled import kernels\n"
+        "assert kernels() is None, 'no numba here: the numpy post-processing'\n"
+        "print(','.join(sorted(m for m in ('matplotlib', 'evo', 'scipy', 'pandas', 'numba') if m in sys.modules)))"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
