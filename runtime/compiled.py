@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ..core.contract import CELL, PostprocessConfig
-from .softmax import model_probabilities, needs_shift, survivors
+from .softmax import model_probabilities, needs_shift, survivors, to_float
 
 _LOADED = {}
 
@@ -47,11 +47,9 @@ def _exponentials(jit, semi: np.ndarray, fix_point: Optional[int], threshold: fl
         cells, rows = np.arange(flat.shape[0]), flat
     if not rows.size:
         return cells, np.zeros(rows.shape, np.float32)
-    if fix_point is None and not shift and rows.dtype == np.float32:
+    if fix_point is None and not shift and rows.dtype == np.float32 and not sparse:
         return cells, cv2.exp(rows)  # a new array: the backend's outputs stay untouched
-    logits = rows.astype(np.float32)
-    if fix_point is not None:
-        logits *= np.float32(2.0**-fix_point)
+    logits = to_float(rows, fix_point, owned=sparse)  # sparse rows are a gathered copy, dense ones the backend's
     if shift:
         logits -= logits.max(axis=1, keepdims=True)
     return cells, cv2.exp(logits, logits)

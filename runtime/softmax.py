@@ -92,8 +92,9 @@ def surviving_cells(logits: np.ndarray, fix_point: Optional[int], threshold: flo
     return survivors(logits[:DUSTBIN].max(axis=0), logits[DUSTBIN], fix_point, threshold)
 
 
-def _to_float(logits: np.ndarray, fix_point: Optional[int], owned: bool) -> np.ndarray:
-    """float32 logits, dequantised with the fix point, that the softmax may overwrite."""
+def to_float(logits: np.ndarray, fix_point: Optional[int], owned: bool) -> np.ndarray:
+    """float32 logits, dequantised with the fix point, that the softmax may overwrite (``owned``: ``logits`` is
+    the caller's own copy, which a float32 input then is)."""
     out = logits if owned and logits.dtype == np.float32 else logits.astype(np.float32)
     if fix_point is not None:
         out *= np.float32(2.0**-fix_point)
@@ -114,10 +115,10 @@ def cell_probabilities(
     if sparse:
         cells = survivors(best, dustbin, fix_point, threshold)
         # gather whole NHWC rows (contiguous) and transpose them, instead of a strided column gather
-        rows = _to_float(channel_major(semi[cells]), fix_point, owned=True)
+        rows = to_float(channel_major(semi[cells]), fix_point, owned=True)
         return cells, softmax_columns(rows, shift)
     owned = not np.shares_memory(logits, semi)
-    return np.arange(logits.shape[1]), softmax_columns(_to_float(logits, fix_point, owned), shift)
+    return np.arange(logits.shape[1]), softmax_columns(to_float(logits, fix_point, owned), shift)
 
 
 def model_probabilities(semi: np.ndarray, recipe) -> Tuple[np.ndarray, np.ndarray]:

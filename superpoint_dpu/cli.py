@@ -594,7 +594,7 @@ def cmd_qat(args) -> int:
         result = train(data.images, labels, args.out, config, weights=args.weights, init=args.init)
         if ranks.main:
             print(format_result(result) + (f"\n{ranks.world} ranks" if ranks.distributed else ""))
-            if args.export_size is not None:
+            if not args.no_export:
                 report = export_qat(result.checkpoint, args.out / "export", *args.export_size, weights=args.weights)
                 print(format_export(report))
     finally:
@@ -905,6 +905,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--export-size", type=_size, default=(480, 640), help="export the trained model at HxW (default 480x640)"
+    )
+    p.add_argument(
+        "--no-export",
+        action="store_true",
+        help="train (or resume) only; the same command without it exports the finished checkpoint",
     )
     p.set_defaults(func=cmd_qat)
 

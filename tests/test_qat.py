@@ -416,25 +416,12 @@ def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
     common = ["--images", str(TUM[0].parent), "--size", "48x64", "--homographies", "2", "--weights", str(weights_path)]
     assert main(["labels", *common, "--out", str(tmp_path / "labels")]) == 0
     assert len(list((tmp_path / "labels").glob("*.npz"))) == len(TUM)
-    assert (
-        main(
-            [
-                "qat",
-                *common,
-                "--labels",
-                str(tmp_path / "labels"),
-                "--out",
-                str(tmp_path / "run"),
-                "--steps",
-                "1",
-                "--batch",
-                "1",
-                "--export-size",
-                "48x64",
-            ]
-        )
-        == 0
-    )
+    run = ["qat", *common, "--labels", str(tmp_path / "labels"), "--out", str(tmp_path / "run"), "--steps", "1"]
+    run += ["--batch", "1", "--export-size", "48x64"]
+    assert main([*run, "--no-export"]) == 0
+    assert not (tmp_path / "run" / "export").exists()
+    assert main(run) == 0  # the finished checkpoint: exported, not trained further
+    assert qat.read_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 1
     model = tmp_path / "run" / "export" / "superpoint_qat_int8_48x64.onnx"
     assert EmulationBackend(model).outputs["desc"].shape == (1, 6, 8, 256)
     assert (tmp_path / "run" / "export" / "superpoint_qat_int8_48x64_fp32.onnx").is_file()

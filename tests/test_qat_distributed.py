@@ -70,26 +70,16 @@ def test_the_global_batch_is_the_same_images_on_any_number_of_ranks():
         distributed.shard(4, 3, 0, 0, Ranks(2, 0))
 
 
-def test_two_gloo_ranks_match_one_process_and_resume_on_another_count(tmp_path, weights_path):
-    """4 steps on 2 ranks == 4 steps on 1 process (losses and every parameter, fix points included); 2 steps on 2
-    ranks resumed to 4 on 1 process == the same; only rank 0 wrote, the export is there once."""
-    fid = ["--objective", "fidelity", "--steps"]
-    out = _qat(tmp_path / "one", *fid, "4", weights=weights_path)
-    assert " ranks\n" not in out
-    out = _qat(tmp_path / "two", *fid, "4", ranks=2, weights=weights_path)
+def test_two_gloo_ranks_label_and_train_as_one_process_and_resume_on_another_count(tmp_path, weights_path):
+    """The labels objective on 2 ranks against 1 process: the labels byte for byte (one thread per process: torch's
+    conv sums differ with the thread count); 4 steps, losses and every parameter, fix points included; 2 steps on 2
+    ranks resumed to 4 on 1 process gives the same; only rank 0 wrote, and only the run without --no-export
+    exported."""
+    train = ["--homographies", "3", "--steps", "4"]
+    out = _qat(tmp_path / "one", *train, "--no-export", weights=weights_path)
+    assert " ranks\n" not in out and "QAT checkpoint" in out
+    out = _qat(tmp_path / "two", *train, ranks=2, weights=weights_path)
     assert out.count("QAT checkpoint") == 1 and "\n2 ranks\n" in out
-    _assert_same_run(tmp_path / "one", tmp_path / "two")
-    _qat(tmp_path / "resumed", *fid, "2", ranks=2, weights=weights_path)
-    assert _state(tmp_path / "resumed")[0] == 2
-    _qat(tmp_path / "resumed", *fid, "4", weights=weights_path)
-    _assert_same_run(tmp_path / "one", tmp_path / "resumed")
-    assert (tmp_path / "two" / "export" / "superpoint_qat_int8_48x64.onnx").is_file()
-
-
-def test_labels_made_on_two_ranks_are_the_labels_of_one(tmp_path, weights_path):
-    """Byte for byte (both runs on one thread per process: torch's conv sums differ with the thread count)."""
-    _qat(tmp_path / "one", "--homographies", "3", "--steps", "0", weights=weights_path)
-    _qat(tmp_path / "two", "--homographies", "3", "--steps", "0", ranks=2, weights=weights_path)
     one = sorted((tmp_path / "one" / "labels").glob("*.npz"))
     two = sorted((tmp_path / "two" / "labels").glob("*.npz"))
     assert [p.name for p in one] == [p.name for p in two] and len(one) == len(TUM)
@@ -98,3 +88,11 @@ def test_labels_made_on_two_ranks_are_the_labels_of_one(tmp_path, weights_path):
     assert not list((tmp_path / "two" / "labels").glob("labels.part*.json"))
     index = (tmp_path / "one" / "labels" / "labels.json").read_text()
     assert (tmp_path / "two" / "labels" / "labels.json").read_text() == index
+    _assert_same_run(tmp_path / "one", tmp_path / "two")
+    labels = ["--labels", str(tmp_path / "one" / "labels"), "--homographies", "3", "--no-export", "--steps"]
+    _qat(tmp_path / "resumed", *labels, "2", ranks=2, weights=weights_path)
+    assert _state(tmp_path / "resumed")[0] == 2
+    _qat(tmp_path / "resumed", *labels, "4", weights=weights_path)
+    _assert_same_run(tmp_path / "one", tmp_path / "resumed")
+    assert (tmp_path / "two" / "export" / "superpoint_qat_int8_48x64.onnx").is_file()
+    assert not (tmp_path / "one" / "export").exists() and not (tmp_path / "resumed" / "export").exists()
