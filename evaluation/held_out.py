@@ -18,7 +18,9 @@ from ..core.contract import placement_name
 from ..core.errors import ConfigError
 from .paired import compare
 
-SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v")
+# the held-out sets, then the validation sets a recipe is chosen on (KITTI frames: never trained on, never reported
+# as held out; held_out.sh section 10)
+SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v", "kitti_v", "kitti_i")
 REFERENCES = ("real", "outdoor", "indoor")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
 LABELS = {
@@ -43,6 +45,7 @@ LABELS = {
     "optical": "FP32 fine-tuned on permissive images, 200 steps (CPU; shipped as `optical`)",
     "ptqopt": "PTQ from `optical`",
     "qatopt": "QAT INT8 from `optical`, fidelity, 175 steps on crops",
+    "qatcos": "QAT INT8 from `optical`, fidelity, 175 steps on crops, cosine",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
     "qatship": "the shipped QAT model (the default of `--backend int8`), re-targeted",

@@ -106,14 +106,20 @@ P="$O/optical_int8"
 mkdir -p "$P/cache"
 [ -f "$P/ptq_int8.onnx" ] || timed $B quantize --images data/tum_fr2_desk --height 480 --width 640 --weights optical \
     --out "$P/ptq_int8.onnx"
+# the model shipped until 2026-12-21 (constant learning rate) and the one shipped since (cosine, the default since)
 # shellcheck disable=SC2086
 [ -f "$P/qat/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
-    "$S/images" --out "$P/qat" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 175
+    "$S/images" --out "$P/qat" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 175 \
+    --lr-schedule constant
+# shellcheck disable=SC2086
+[ -f "$P/qatcos/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
+    "$S/images" --out "$P/qatcos" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 175 \
+    --lr-schedule cosine
 # shellcheck disable=SC2086
 [ -f "$P/adaround_int8.onnx" ] || timed $B quantize --images $OPEN_CAL --height 480 --width 640 --weights optical \
     --algorithm adaround --num-images 16 --out "$P/adaround_int8.onnx"
 declare -A OPT=([ptqopt]="$P/ptq_int8.onnx" [qatopt]="$P/qat/export/superpoint_qat_int8_480x640.onnx"
-                [adaopt]="$P/adaround_int8.onnx")
+                [qatcos]="$P/qatcos/export/superpoint_qat_int8_480x640.onnx" [adaopt]="$P/adaround_int8.onnx")
 for set in real outdoor_v outdoor_i indoor_v; do
   ln -sf "$O/${set}_optical.json" "$P/${set}_fp32.json"
   ln -sf "$O/${set}_sift.json" "$P/${set}_sift.json"
@@ -151,11 +157,11 @@ mkdir -p "$M/pairs" "$M/cache"
 [ -d "$M/pairs/outdoor_i" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$M/pairs/outdoor_i" --per-image 6 --seed 1 --kind illumination
 [ -d "$M/pairs/indoor_v" ] || timed $B pairs make "$S/images/indoor" --out "$M/pairs/indoor_v" --per-image 12 --seed 2 --kind viewpoint
 ln -sf "$O/real_optical.json" "$M/real_fp32.json"
-for name in ptqopt qatopt; do ln -sf "$P/real_${name}.json" "$M/real_${name}.json"; done
+for name in ptqopt qatopt qatcos; do ln -sf "$P/real_${name}.json" "$M/real_${name}.json"; done
 for set in outdoor_v outdoor_i indoor_v; do
   [ -f "$M/${set}_fp32.json" ] || timed $B eval hpatches "$M/pairs/$set" --size 480x640 --means-only \
       --json "$M/${set}_fp32.json" --cache "$M/cache/${set}_fp32" --backend torch --weights optical
-  for name in ptqopt qatopt; do
+  for name in ptqopt qatopt qatcos; do
     [ -f "$M/${set}_${name}.json" ] || timed $B eval hpatches "$M/pairs/$set" --size 480x640 --means-only \
         --json "$M/${set}_${name}.json" --cache "$M/cache/${set}_${name}" --backend int8 --model "${OPT[$name]}" \
         --softmax ps ps-int8
@@ -177,3 +183,26 @@ for set in real outdoor_v outdoor_i indoor_v; do
   small ptq240 --backend int8 --model "$PTQ240" --softmax ps ps-int8
 done
 $B eval tables "$T" --bar prec@3=0.02,H@3=0.03 | tee "$T/tables.md"
+
+# 10. the validation a QAT recipe is chosen on, before the held-out sets score it: 20 KITTI frames (never trained on,
+# never reported as held out; KITTI is non-commercial, so measured only), fidelity on the frames and 80 synthetic
+# pairs of them, FP32 and each QAT model from optical (a folder of its own; eval tables names the sets kitti_v/kitti_i)
+K="$O/validation"
+KITTI="$S/kitti/00_frames_100_119/image_0"
+mkdir -p "$K/cache"
+[ -d "$K/pairs/kitti_v" ] || timed $B pairs make "$KITTI" --out "$K/pairs/kitti_v" --per-image 2 --seed 7 --kind viewpoint
+[ -d "$K/pairs/kitti_i" ] || timed $B pairs make "$KITTI" --out "$K/pairs/kitti_i" --per-image 2 --seed 8 --kind illumination
+for set in kitti_v kitti_i; do
+  [ -f "$K/${set}_fp32.json" ] || timed $B eval hpatches "$K/pairs/$set" --size 480x640 --means-only \
+      --json "$K/${set}_fp32.json" --cache "$K/cache/${set}_fp32" --backend torch --weights optical
+  for name in qatopt qatcos; do
+    [ -f "$K/${set}_${name}.json" ] || timed $B eval hpatches "$K/pairs/$set" --size 480x640 --means-only \
+        --json "$K/${set}_${name}.json" --cache "$K/cache/${set}_${name}" --backend int8 --model "${OPT[$name]}" \
+        --softmax ps ps-int8
+  done
+done
+for name in qatopt qatcos; do
+  [ -f "$K/fid_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${OPT[$name]}" \
+      --images "$KITTI" --sensitivity-images 0 --json "$K/fid_${name}.json"
+done
+$B eval tables "$K" --bar prec@3=0.02,H@3=0.03 | tee "$K/tables.md"

@@ -878,8 +878,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lr-schedule",
         choices=("constant", "cosine"),
-        default="constant",
-        help="constant (default), or cosine: anneal both learning rates to 0 over the run",
+        default="cosine",
+        help="cosine (default): anneal both learning rates to 0 over the run; or constant",
     )
     p.add_argument(
         "--objective",

@@ -269,15 +269,15 @@ def test_cosine_schedule_anneals_both_learning_rates(trained):
     checkpoint, _ = trained
     config = qat.QatConfig(steps=3, size=SIZE, lr_schedule="cosine")  # as the fixture trained
     assert [qat.lr_factor(config, s) for s in (0, 3)] == [1.0, 0.0]
-    assert qat.lr_factor(qat.QatConfig(steps=3, size=SIZE), 2) == 1.0  # the default: constant
+    assert qat.lr_factor(qat.QatConfig(steps=3, size=SIZE), 2) == pytest.approx(0.25)  # the default: cosine
+    assert qat.lr_factor(qat.QatConfig(steps=3, size=SIZE, lr_schedule="constant"), 2) == 1.0
     groups = qat.read_checkpoint(checkpoint)["optimizer"]["param_groups"]  # after step 2 of 3 (0-based)
     assert np.allclose([g["lr"] for g in groups], [config.lr * 0.25, config.fix_point_lr * 0.25])
     with pytest.raises(ConfigError, match="lr_schedule"):
         qat.QatConfig(lr_schedule="step")
-    older = {k: v for k, v in asdict(qat.QatConfig()).items() if k != "lr_schedule"}  # before the setting
-    assert qat.checkpoints._same_run(older, asdict(qat.QatConfig())) and not qat.checkpoints._same_run(
-        older, asdict(config)
-    )
+    constant = qat.QatConfig(steps=3, size=SIZE, lr_schedule="constant")
+    older = {k: v for k, v in asdict(constant).items() if k != "lr_schedule"}  # before the setting: constant
+    assert qat.checkpoints._same_run(older, asdict(constant)) and not qat.checkpoints._same_run(older, asdict(config))
 
 
 def test_shift_limits_are_enforced(float_model, images):

@@ -74,8 +74,10 @@ def test_two_gloo_ranks_label_and_train_as_one_process_and_resume_on_another_cou
     """The labels objective on 2 ranks against 1 process: the labels byte for byte (one thread per process: torch's
     conv sums differ with the thread count); 4 steps, losses and every parameter, fix points included; 2 steps on 2
     ranks resumed to 4 on 1 process gives the same; only rank 0 wrote, and only the run without --no-export
-    exported."""
-    train = ["--homographies", "3", "--steps", "4"]
+    exported. At a constant learning rate: resuming to more steps would stretch the cosine default, and on the
+    cosine path the all-reduce's summation order flips the int8 codes of weights at a rounding boundary (44 of 1.3 M
+    after 4 steps, measured), which moves the 4th loss by 1e-3 instead of 1e-7."""
+    train = ["--homographies", "3", "--lr-schedule", "constant", "--steps", "4"]
     out = _qat(tmp_path / "one", *train, "--no-export", weights=weights_path)
     assert " ranks\n" not in out and "QAT checkpoint" in out
     out = _qat(tmp_path / "two", *train, ranks=2, weights=weights_path)
@@ -89,7 +91,8 @@ def test_two_gloo_ranks_label_and_train_as_one_process_and_resume_on_another_cou
     index = (tmp_path / "one" / "labels" / "labels.json").read_text()
     assert (tmp_path / "two" / "labels" / "labels.json").read_text() == index
     _assert_same_run(tmp_path / "one", tmp_path / "two")
-    labels = ["--labels", str(tmp_path / "one" / "labels"), "--homographies", "3", "--no-export", "--steps"]
+    labels = ["--labels", str(tmp_path / "one" / "labels"), "--homographies", "3", "--no-export"]
+    labels += ["--lr-schedule", "constant", "--steps"]
     _qat(tmp_path / "resumed", *labels, "2", ranks=2, weights=weights_path)
     assert _state(tmp_path / "resumed")[0] == 2
     _qat(tmp_path / "resumed", *labels, "4", weights=weights_path)

@@ -75,14 +75,17 @@ def load_qat_model(path, spec: Optional[BitSpec] = None):
 
 
 RUN_ONLY = ("steps", "checkpoint_every", "device")  # may change when a run is resumed
+# settings whose default changed: what a checkpoint written before the setting existed trained with
+BEFORE_SETTING = {"lr_schedule": "constant"}
 
 
 def _same_run(saved: Dict, current: Dict) -> bool:
     """Whether a checkpoint's config is the current run's, up to how long and where it runs.
 
-    A setting the checkpoint lacks (it was written before the setting existed) counts as its default.
+    A setting the checkpoint lacks (it was written before the setting existed) counts as what the training did
+    before it existed: ``BEFORE_SETTING``, else its default.
     """
-    defaults = asdict(QatConfig())
+    defaults = {**asdict(QatConfig()), **BEFORE_SETTING}
     saved = {**{k: defaults[k] for k in current if k not in saved and k in defaults}, **saved}
     return {k: v for k, v in saved.items() if k not in RUN_ONLY} == {
         k: v for k, v in current.items() if k not in RUN_ONLY

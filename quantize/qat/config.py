@@ -23,7 +23,7 @@ class QatConfig:
     image_size: Optional[Tuple[int, int]] = None  # the size the images are loaded at (None: ``size``)
     lr: float = 1e-4
     fix_point_lr: float = 5e-3
-    lr_schedule: str = "constant"
+    lr_schedule: str = "cosine"  # constant until 2026-12-21: cosine keeps more of FP32 (docs/HELD_OUT.md)
     objective: str = "labels"
     distill: float = 1.0  # "labels" only; re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
     heatmap_weight: float = 1.0  # "fidelity" only: weight of the log-heatmap term around the threshold

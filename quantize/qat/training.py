@@ -20,8 +20,9 @@ from .losses import make_batch, qat_losses
 def lr_factor(config: QatConfig, step: int) -> float:
     """The multiplier of both learning rates at ``step`` (0-based) of ``config.steps``.
 
-    "cosine" anneals from 1 to 0 over the run, so the last steps barely move the weights or the fix
-    points. At 200 steps it did not beat "constant" (docs/QAT.md); it is there for longer runs.
+    "cosine" (the default) anneals from 1 to 0 over the run, so the last steps barely move the weights or the fix
+    points: the fidelity run of the shipped INT8 model ends at a lower loss with it than with "constant" on the
+    same batches, and keeps more of FP32's points (docs/HELD_OUT.md); INT4 at "constant" collapsed (docs/QAT.md).
     A resumed run with a larger ``steps`` stretches the cosine, so the learning rate rises again.
     """
     if config.lr_schedule == "constant" or config.steps <= 0:
