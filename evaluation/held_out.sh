@@ -174,6 +174,8 @@ $B eval tables "$M" --bar prec@3=0.02,H@3=0.03 | tee "$M/tables.md"
 T="$O/at_240x320"
 mkdir -p "$T/cache"
 PTQ240=$(${PYTHON:-python} -c "from superpoint_dpu.quantize.ptq import cached_int8_model as c; print(c('optical', 240, 320))")
+FORMER240=$(${PYTHON:-python} -c "from superpoint_dpu.quantize.resize import resize_model as r
+print(r('$P/qat/export/superpoint_qat_int8_480x640.onnx', 240, 320))")  # qatopt, shipped until 2026-12-21
 for set in real outdoor_v outdoor_i indoor_v; do
   small() { local name=$1; shift
     [ -f "$T/${set}_${name}.json" ] || timed $B eval hpatches "${SETS[$set]}" --size 240x320 --means-only \
@@ -181,6 +183,7 @@ for set in real outdoor_v outdoor_i indoor_v; do
   small fp32 --backend torch --weights optical
   small qatship --backend int8 --softmax ps ps-int8
   small ptq240 --backend int8 --model "$PTQ240" --softmax ps ps-int8
+  small qatopt --backend int8 --model "$FORMER240" --softmax ps ps-int8
 done
 $B eval tables "$T" --bar prec@3=0.02,H@3=0.03 | tee "$T/tables.md"
 
