@@ -6,6 +6,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 BOARD_VENV := build/board-venv
 BOARD_REC := build/board-env
+# The suites run on one pytest-xdist worker per core, at most 4 (each worker's onnxruntime and torch use every core
+# too): on 2 cores the host suite takes 237 s instead of 363 s. `make test PYTEST_WORKERS=` runs them in one process.
+PYTEST_WORKERS ?= -n auto --maxprocesses 4
 
 .PHONY: demo test host-test board-test setup clean
 
@@ -18,7 +21,7 @@ host-test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python tools/import_graph.py
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
 # The board's environment (numpy 1.26, no torch/onnx/onnxruntime/amd-quark), the wheel installed without the host
 # extras; the fake DPU replays what record.py recorded on the host; the board's recording is compared with the
@@ -29,9 +32,9 @@ board-test: $(STAMP)
 	$(BIN)/python -m pip wheel --quiet --no-deps --no-build-isolation -w build/wheel .
 	$(PYTHON) -m venv $(BOARD_VENV)
 	$(BOARD_VENV)/bin/python -m pip install --quiet -c tests/board_env/constraints.txt \
-		"$$(ls build/wheel/superpoint_dpu-*.whl)[eval]" pytest hypothesis nbclient nbformat ipykernel
+		"$$(ls build/wheel/superpoint_dpu-*.whl)[eval]" pytest pytest-xdist hypothesis nbclient nbformat ipykernel
 	@echo "board-test: the host suite against the wheel without torch/onnx/onnxruntime/amd-quark (numpy-only tests run)"
-	cd build && $(CURDIR)/$(BOARD_VENV)/bin/pytest -q -p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests
+	cd build && $(CURDIR)/$(BOARD_VENV)/bin/pytest -q $(PYTEST_WORKERS) -p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests
 	$(BIN)/python tests/board_env/record.py $(BOARD_REC)
 	cd build && SUPERPOINT_DPU_BOARD_ENV=$(CURDIR)/$(BOARD_REC) SUPERPOINT_DPU_HOST_CLI=$(CURDIR)/$(BIN)/superpoint-dpu \
 		$(CURDIR)/$(BOARD_VENV)/bin/pytest -q -p no:cacheprovider --rootdir=$(CURDIR) $(CURDIR)/tests/board_env
