@@ -585,6 +585,7 @@ def cmd_qat(args) -> int:
         photometric=args.photometric,
         seed=args.seed,
         device=args.device,
+        amp=args.amp,
     )
     ranks = distributed.ranks_from_env()
     distributed.init(ranks, args.device)
@@ -710,6 +711,8 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .quantize.qat.config import AMP_MODES, LR_SCHEDULES  # numpy only
+
     parser = argparse.ArgumentParser(
         prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation"
     )
@@ -851,7 +854,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int_at_least(0), default=200, help="optimiser steps (default 200)")
     p.add_argument("--batch", type=int_at_least(1), default=2, help="image pairs per step (default 2)")
     p.add_argument("--lr", type=float, default=1e-4, help="learning rate (Adam) (default 1e-4)")
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine", help="default cosine")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="cosine", help="default cosine")
     p.add_argument(
         "--distill",
         type=float,
@@ -877,7 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4, help="learning rate of the weights (Adam)")
     p.add_argument(
         "--lr-schedule",
-        choices=("constant", "cosine"),
+        choices=LR_SCHEDULES,
         default="cosine",
         help="cosine (default): anneal both learning rates to 0 over the run; or constant",
     )
@@ -902,6 +905,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="change each view's brightness, contrast, noise, shade and blur as SuperPoint's training does "
         "(quantize/qat/photometric.py); the teacher sees the same views",
+    )
+    p.add_argument(
+        "--amp",
+        choices=AMP_MODES,
+        default="off",
+        help="mixed precision of the QAT model's forward pass: bf16 or fp16 autocast (fp16 for GPUs); the fake "
+        "quantisers stay exact, the export is float32 (docs/QAT.md) (default off)",
     )
     p.add_argument(
         "--export-size", type=_size, default=(480, 640), help="export the trained model at HxW (default 480x640)"

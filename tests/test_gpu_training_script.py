@@ -12,11 +12,13 @@ pytest.importorskip("torch")
 pytest.importorskip("brevitas")
 pytest.importorskip("onnxruntime")
 
+from superpoint_dpu.quantize.qat import read_checkpoint  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_gpu_script_runs_every_stage_and_exports_each_variant(tmp_path, weights_path):
-    settings = {"DEVICE": "cpu", "SIZE": "48x64", "BATCH": "1", "HOMOGRAPHIES": "2", "EXPORT": "48x64"}
+    settings = {"DEVICE": "cpu", "SIZE": "48x64", "BATCH": "1", "HOMOGRAPHIES": "2", "EXPORT": "48x64", "AMP": "bf16"}
     env = {**os.environ, **settings, "SUPERPOINT_DPU": f"{sys.executable} -m superpoint_dpu"}
     env["SUPERPOINT_DPU_WEIGHTS"] = str(weights_path)
     env.update({k: "1" for k in ("STEPS_FT", "STEPS4", "STEPS3", "STEPS424")})
@@ -36,6 +38,7 @@ def test_the_gpu_script_runs_every_stage_and_exports_each_variant(tmp_path, weig
         export = out / f"int{bits}" / "export"
         assert (export / f"superpoint_qat_int{bits}_48x64.onnx").is_file(), sorted(export.iterdir())
         assert list(export.glob("*.qonnx.onnx")), sorted(export.iterdir())
+        assert read_checkpoint(out / f"int{bits}" / "checkpoint.pt")["state"]["config"]["amp"] == "bf16"
 
 
 def test_the_gpu_script_needs_images(tmp_path):

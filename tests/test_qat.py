@@ -170,12 +170,12 @@ def test_few_qat_steps_reduce_the_loss_on_a_fixed_batch(float_model, images, pla
 def _steps_on_one_batch(model, teacher, batch, config, steps: int = 6):
     """``steps`` optimiser steps on the same batch: the total loss of each, and the last step's term names."""
     optimizer = qat.training._optimizer(model, config)
+    scaler = qat.training.grad_scaler(config, torch.device("cpu"))
     losses = []
     for _ in range(steps):
         terms = qat.qat_losses(model, teacher, batch, config, torch.device("cpu"))
         optimizer.zero_grad()
-        terms["total"].backward()
-        optimizer.step()
+        qat.training.backward_step(terms["total"], optimizer, scaler)
         model.enforce_dpu_limits()
         losses.append(float(terms["total"].detach()))
     return losses, set(terms)
@@ -278,6 +278,60 @@ def test_cosine_schedule_anneals_both_learning_rates(trained):
     constant = qat.QatConfig(steps=3, size=SIZE, lr_schedule="constant")
     older = {k: v for k, v in asdict(constant).items() if k != "lr_schedule"}  # before the setting: constant
     assert qat.checkpoints._same_run(older, asdict(constant)) and not qat.checkpoints._same_run(older, asdict(config))
+
+
+@pytest.mark.parametrize("amp, worst_codes", [("bf16", 32), ("fp16", 8)])
+def test_mixed_precision_keeps_the_fake_quantisers_exact(float_model, images, amp, worst_codes):
+    """bf16 / fp16 autocast: the convs run in the narrow format, every fake quantiser in float32 and on its grid, the
+    quantised weights are those of float32, the heads come back float32 within a few codes of the float32 pass, and
+    training under it (fp16: with its GradScaler) reduces the loss."""
+    dtype = getattr(torch, qat.config.AMP_DTYPES[amp])
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
+    x = torch.from_numpy(images.images[:2])[:, None]
+    fix = model.fix_points()
+    seen = {}
+    watched = {f"{n}.act": m for n, m in model.acts.items()} | {
+        f"{n}.affine.act": m for n, m in model.affine_acts.items()
+    }
+    watched |= {f"conv:{n}": m for n, m in model.convs.items()}
+    hooks = [
+        m.register_forward_hook(lambda m, inp, out, name=name: seen.__setitem__(name, (inp[0], out)))
+        for name, m in watched.items()
+    ]
+    config = qat.QatConfig(size=SIZE, fix_point_lr=0.0, amp=amp)
+    with torch.no_grad():
+        semi, desc = qat.losses.student(model, x, config)
+        for name, (inp, out) in seen.items():
+            out = out.value if hasattr(out, "value") else out
+            if name.startswith("conv:"):
+                assert out.dtype == dtype, name
+                continue
+            assert inp.dtype == torch.float32 and out.dtype == torch.float32, name
+            codes = out * 2.0 ** fix[name]
+            assert torch.equal(codes, torch.round(codes)) and float(codes.abs().max()) <= 128, name
+        assert len(seen) == len(watched)
+        conv = model.convs["conv3a"]
+        with torch.autocast("cpu", dtype=dtype):
+            w_amp = conv.quant_weight().value
+        assert torch.equal(w_amp, conv.quant_weight().value)
+        for hook in hooks:
+            hook.remove()
+        semi_32, _ = model(x)
+    assert semi.dtype == torch.float32 and desc.dtype == torch.float32
+    steps = (semi - semi_32).abs() * 2 ** fix["semi"]
+    worst, typical = float(steps.max()), float(steps.median())
+    assert worst <= worst_codes and typical <= 3, (worst, typical, steps.mean())
+    batch = qat.make_batch(
+        images.images, None, [0, 1], np.random.default_rng(0), AdaptationConfig(**config.warp), photometric=False
+    )
+    losses, _ = _steps_on_one_batch(
+        model, float_model, batch, qat.QatConfig(**{**asdict(config), "objective": "fidelity"})
+    )
+    assert losses[-1] < 0.8 * losses[0], losses
+    with pytest.raises(ConfigError, match="amp must be one of off, bf16, fp16"):
+        qat.QatConfig(amp="tf32")
+    # a run may resume with another precision, as on another device
+    assert qat.checkpoints._same_run(asdict(config), {**asdict(config), "amp": "off"})
 
 
 def test_shift_limits_are_enforced(float_model, images):

@@ -74,7 +74,7 @@ def load_qat_model(path, spec: Optional[BitSpec] = None):
     return model, payload
 
 
-RUN_ONLY = ("steps", "checkpoint_every", "device")  # may change when a run is resumed
+RUN_ONLY = ("steps", "checkpoint_every", "device", "amp")  # may change when a run is resumed
 # settings whose default changed: what a checkpoint written before the setting existed trained with
 BEFORE_SETTING = {"lr_schedule": "constant"}
 

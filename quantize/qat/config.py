@@ -10,11 +10,16 @@ LR_SCHEDULES = ("constant", "cosine")
 # "fidelity": match the float model's outputs (no labels); "labels": SuperPoint's losses on homographic-adaptation
 # labels plus ``distill`` times the distillation (docs/QAT.md compares them).
 OBJECTIVES = ("fidelity", "labels")
+# Mixed precision of the QAT model's forward pass (torch.autocast): "off", or the autocast dtype (quantize/qat/losses.py
+# ``student``); with fp16 a GradScaler keeps the small gradients from underflowing (training.grad_scaler).
+AMP_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}  # torch dtype names
+AMP_MODES = ("off",) + tuple(AMP_DTYPES)
 
 
 @dataclass
 class QatConfig:
-    """What and how to train. ``size`` (H, W) multiples of 8; ``device`` "cpu" or "cuda"."""
+    """What and how to train. ``size`` (H, W) multiples of 8; ``device`` "cpu" or "cuda"; ``amp`` one of
+    ``AMP_MODES``."""
 
     bits: str = "8"
     steps: int = 200
@@ -36,6 +41,7 @@ class QatConfig:
     checkpoint_every: int = 25
     seed: int = 0
     device: str = "cpu"
+    amp: str = "off"
     warp: Dict = field(
         default_factory=lambda: {"scale": 0.15, "rotation_deg": 15.0, "perspective": 0.08, "translation": 0.08}
     )
@@ -58,6 +64,8 @@ class QatConfig:
             raise ConfigError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.amp not in AMP_MODES:
+            raise ConfigError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
 
 
 @dataclass

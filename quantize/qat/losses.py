@@ -11,7 +11,7 @@ from typing import Dict, Sequence
 import numpy as np
 
 from ...core.contract import DEFAULT_THRESHOLD
-from .config import QatConfig
+from .config import AMP_DTYPES, QatConfig
 from .photometric import augment
 
 
@@ -171,11 +171,30 @@ def per_image_mean(values, mask):
     return (total / count.clamp(min=1)).mean()
 
 
+def student(model, x, config: QatConfig):
+    """The QAT model's (semi, desc) on ``x`` as float32, its forward pass under ``config.amp`` autocast.
+
+    Under autocast only the convs run in bf16/fp16. They read int8-grid activations, weights and bias, which both
+    formats hold exactly, sum in float32 and round the sum to the narrow format (bf16: 8 significant bits, fp16: 11).
+    Every fake quantiser gets its input back in float32 (the model's ``unit``), so its power-of-two scaling, rounding
+    and clipping are those of the float32 model. The rounded sums flip a few activation codes, which later layers
+    propagate: training-time noise only (docs/QAT.md gives the measure); the export and the emulation compute in
+    float32 and int32. The teacher and the losses stay in float32.
+    """
+    import torch
+
+    if config.amp == "off":
+        return model(x)
+    with torch.autocast(x.device.type, dtype=getattr(torch, AMP_DTYPES[config.amp])):
+        semi, desc = model(x)
+    return semi.float(), desc.float()
+
+
 def fidelity_losses(model, teacher, x, config: QatConfig) -> Dict[str, "object"]:
     """The "fidelity" objective: KL per cell, the log-heatmap term, the descriptor cosine (torch scalars)."""
     import torch
 
-    semi, desc = model(x)
+    semi, desc = student(model, x, config)
     with torch.no_grad():
         semi_t, desc_t = teacher(x)
     terms = {}
@@ -196,7 +215,7 @@ def qat_losses(model, teacher, batch, config: QatConfig, device) -> Dict[str, "o
     x = torch.from_numpy(np.concatenate([batch["image"], batch["warped"]]).astype(np.float32))[:, None].to(device)
     if config.objective == "fidelity":
         return fidelity_losses(model, teacher, x, config)
-    semi, desc = model(x)
+    semi, desc = student(model, x, config)
     b = len(batch["image"])
     target = torch.from_numpy(np.concatenate([batch["target"], batch["target_warped"]])).to(device)
     cells = F.cross_entropy(semi, target.clamp(min=0), reduction="none")

@@ -110,9 +110,11 @@ def build_qat_model(shapes: Dict[str, List[int]], affines: Sequence[str], spec: 
             self.pool = nn.MaxPool2d(kernel_size=2, stride=2)  # on-grid in, on-grid out: no requantisation
 
         def unit(self, name, x):
-            x = self.acts[name](self.convs[name](x))
+            """conv, its quantiser (ReLU), and the affine and its quantiser where the layer has one. Each quantiser
+            gets its input in float32: under autocast (``QatConfig.amp``) only the convs run in bf16/fp16."""
+            x = self.acts[name](self.convs[name](x).float())
             if name in self.affines:
-                x = self.affine_acts[name](self.affines[name](x))
+                x = self.affine_acts[name](self.affines[name](x).float())
             return x
 
         def forward(self, image):
@@ -121,8 +123,8 @@ def build_qat_model(shapes: Dict[str, List[int]], affines: Sequence[str], spec: 
                 x = self.unit(name, x)
                 if name in POOL_AFTER:
                     x = self.pool(x)
-            semi = self.outputs["semi"](self.convs["convPb"](self.unit("convPa", x)))
-            desc = self.outputs["desc"](self.convs["convDb"](self.unit("convDa", x)))
+            semi = self.outputs["semi"](self.convs["convPb"](self.unit("convPa", x)).float())
+            desc = self.outputs["desc"](self.convs["convDb"](self.unit("convDa", x)).float())
             return semi, desc
 
         def fix_points(self) -> Dict[str, int]:

@@ -1,5 +1,6 @@
 """The training loop (``train``): resumable, checkpointed every ``checkpoint_every`` steps, shift limits enforced after
-every optimiser step; on one process or on the ranks torchrun starts (quantize/qat/distributed.py)."""
+every optimiser step; on one process or on the ranks torchrun starts (quantize/qat/distributed.py); the forward pass
+in mixed precision with ``amp`` (quantize/qat/losses.student)."""
 
 import math
 import time
@@ -28,6 +29,25 @@ def lr_factor(config: QatConfig, step: int) -> float:
     if config.lr_schedule == "constant" or config.steps <= 0:
         return 1.0
     return 0.5 * (1.0 + math.cos(math.pi * min(step, config.steps) / config.steps))
+
+
+def grad_scaler(config: QatConfig, device):
+    """A GradScaler for ``amp`` fp16, whose small gradients would underflow unscaled; None otherwise."""
+    import torch
+
+    return torch.amp.GradScaler(device.type) if config.amp == "fp16" else None
+
+
+def backward_step(total, optimizer, scaler=None) -> None:
+    """Backpropagate ``total`` and step ``optimizer``. With a ``scaler`` the gradients are scaled, and a step whose
+    gradients overflowed is skipped and the scale lowered."""
+    if scaler is None:
+        total.backward()
+        optimizer.step()
+        return
+    scaler.scale(total).backward()
+    scaler.step(optimizer)
+    scaler.update()
 
 
 def _set_lr(optimizer, config: QatConfig, step: int) -> float:
@@ -135,12 +155,12 @@ def train(
         initial=start,
         total=config.steps,
     )
+    scaler = grad_scaler(config, device)
     for step in bar:
         terms = qat_losses(net, teacher, step_batch(images, labels, step, config, ranks, warp), config, device)
         optimizer.zero_grad()
-        terms["total"].backward()
         factor = _set_lr(optimizer, config, step)
-        optimizer.step()
+        backward_step(terms["total"], optimizer, scaler)
         moves += model.enforce_dpu_limits()
         distributed.check_in_sync(model, ranks)
         row = {k: float(distributed.mean_over_ranks(v.detach(), ranks)) for k, v in terms.items()}
