@@ -6,8 +6,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 BOARD_VENV := build/board-venv
 BOARD_REC := build/board-env
-# The suites run on one pytest-xdist worker per core, at most 4 (each worker's onnxruntime and torch use every core
-# too): on 2 cores the host suite takes 237 s instead of 363 s. `make test PYTEST_WORKERS=` runs them in one process.
+# The suites run on one pytest-xdist worker per core, at most 4, each worker pinned to its share of the cores
+# (tests/conftest.py): on 2 cores the host suite took 302 s instead of 492 s (docs/EMULATION.md). `make test
+# PYTEST_WORKERS=` runs them in one process.
 PYTEST_WORKERS ?= -n auto --maxprocesses 4
 
 .PHONY: demo test host-test board-test setup clean

@@ -17,6 +17,20 @@ def requires(*modules: str):
     return pytest.mark.skipif(bool(missing), reason=f"needs {', '.join(missing)}, which is not installed here")
 
 
+def pytest_configure(config):
+    """Under pytest-xdist, give each worker its own share of the cores (sched_setaffinity, which the CLI processes
+    and notebook kernels it starts inherit), so that the workers' onnxruntime and torch thread pools, sized from the
+    affinity, do not oversubscribe the machine."""
+    import os
+
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if not worker.startswith("gw") or count < 2 or not hasattr(os, "sched_setaffinity"):
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    mine = cores[int(worker[2:]) % count :: count] if len(cores) >= count else cores
+    os.sched_setaffinity(0, mine or cores)
+
+
 DATA = Path(__file__).parent.parent / "data"  # the sample data, shipped in the package
 BOAT = DATA / "boat_gf"
 TUM = sorted((DATA / "tum_fr2_desk").glob("*.png"))
