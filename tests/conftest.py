@@ -19,8 +19,8 @@ def requires(*modules: str):
 
 def pytest_configure(config):
     """Under pytest-xdist, give each worker its own share of the cores (sched_setaffinity, which the CLI processes
-    and notebook kernels it starts inherit), so that the workers' onnxruntime and torch thread pools, sized from the
-    affinity, do not oversubscribe the machine."""
+    and notebook kernels it starts inherit), so that the workers' onnxruntime and torch threads, confined to it, do
+    not oversubscribe the machine."""
     import os
 
     worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
