@@ -130,6 +130,22 @@ def test_every_install_hint_names_the_extra_that_has_the_package(root=ROOT):
         assert extra == wanted, f"{where}: require({module!r}, {extra!r}) but pyproject has it in [{wanted}]"
 
 
+def test_every_python_package_of_the_tree_is_in_the_wheel(root=ROOT):
+    """Each folder with an ``__init__.py`` is a package that setuptools installs; a missing one (as quantize/qat
+    was) imports in the editable checkout and fails in every installed wheel."""
+    tomllib = pytest.importorskip("tomllib")
+    setup = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {folder: package for package, folder in setup["package-dir"].items()}
+    found = set()
+    for init in root.glob("*/**/__init__.py"):
+        relative = init.parent.relative_to(root)
+        if relative.parts[0] in ("tests", "build", ".venv", "tools") or relative.parts[0] not in folders:
+            continue
+        found.add(".".join([folders[relative.parts[0]], *relative.parts[1:]]))
+    assert "superpoint_dpu.quantize.qat" in found
+    assert found <= set(setup["packages"]), sorted(found - set(setup["packages"]))
+
+
 def test_board_lists_in_the_help_are_the_board_table(capsys):
     from superpoint_dpu.overlays.boards import BOARDS
 
