@@ -711,7 +711,7 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .quantize.qat.config import AMP_MODES, LR_SCHEDULES  # numpy only
+    from .quantize.training_options import AMP_MODES, LR_SCHEDULES  # no torch: the board parses too
 
     parser = argparse.ArgumentParser(
         prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation"

@@ -146,6 +146,17 @@ def test_every_python_package_of_the_tree_is_in_the_wheel(root=ROOT):
     assert found <= set(setup["packages"]), sorted(found - set(setup["packages"]))
 
 
+def test_the_parser_builds_without_the_host_extras():
+    """The board has no torch or Brevitas: building the parser (every command's help and choices) must not need
+    them."""
+    code = (
+        "import sys\nfor m in ('torch', 'brevitas', 'onnx', 'onnxruntime', 'quark'): sys.modules[m] = None\n"
+        "from superpoint_dpu.cli import build_parser\nbuild_parser()"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+
+
 def test_board_lists_in_the_help_are_the_board_table(capsys):
     from superpoint_dpu.overlays.boards import BOARDS
 

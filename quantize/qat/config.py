@@ -4,16 +4,10 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 from ...core.errors import ConfigError
+from ..training_options import AMP_DTYPES, AMP_MODES, LR_SCHEDULES, OBJECTIVES
 from .bits import parse_bits
 
-LR_SCHEDULES = ("constant", "cosine")
-# "fidelity": match the float model's outputs (no labels); "labels": SuperPoint's losses on homographic-adaptation
-# labels plus ``distill`` times the distillation (docs/QAT.md compares them).
-OBJECTIVES = ("fidelity", "labels")
-# Mixed precision of the QAT model's forward pass (torch.autocast): "off", or the autocast dtype (quantize/qat/losses.py
-# ``student``); with fp16 a GradScaler keeps the small gradients from underflowing (training.grad_scaler).
-AMP_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}  # torch dtype names
-AMP_MODES = ("off",) + tuple(AMP_DTYPES)
+__all__ = ["AMP_DTYPES", "AMP_MODES", "LR_SCHEDULES", "OBJECTIVES", "QatConfig", "QatResult"]
 
 
 @dataclass

@@ -1,0 +1,12 @@
+"""The choices of the training commands (``qat``, ``finetune``), in a module that needs no torch: the CLI's parser
+reads them on the board too, where the QAT package (Brevitas, torch) cannot import; ``qat.config`` validates
+against them."""
+
+LR_SCHEDULES = ("constant", "cosine")
+# "fidelity": match the float model's outputs (no labels); "labels": SuperPoint's losses on homographic-adaptation
+# labels plus ``distill`` times the distillation (docs/QAT.md compares them).
+OBJECTIVES = ("fidelity", "labels")
+# Mixed precision of the QAT model's forward pass (torch.autocast): "off", or the autocast dtype (quantize/qat/losses.py
+# ``student``); with fp16 a GradScaler keeps the small gradients from underflowing (qat.training.grad_scaler).
+AMP_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}  # torch dtype names
+AMP_MODES = ("off",) + tuple(AMP_DTYPES)
