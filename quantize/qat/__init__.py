@@ -19,7 +19,9 @@ distillation to the float model (65-way KL on the cells, 1 - cosine on the coars
 
 Modules: ``bits`` (bit specs), ``quantizers`` (Brevitas quantisers), ``model_layout`` and ``model`` (the network and
 the shift limits), ``init`` (from the float model), ``losses`` (batches and losses), ``config``, ``checkpoints``,
-``training``. The names below are the package's API; every module imports only numpy at import.
+``training``. The names below are the package's API. Every module imports only numpy at import, except that
+``model_layout`` takes the layer tables from ``models.deployable``, which imports torch: the package needs the host
+extras (the CLI's parser reads its choices from ``quantize/training_options.py``).
 """
 
 from . import distributed
