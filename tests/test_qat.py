@@ -265,6 +265,24 @@ def test_training_is_resumable_and_checkpointed(trained, images, plain_labels, w
     assert checkpoint.read_bytes() == before
 
 
+def test_an_fp16_run_resumes_at_its_gradient_scale(tmp_path, images, plain_labels, weights_path):
+    """The GradScaler's state goes into the checkpoint and comes back on resume: a resumed fp16 run keeps the scale
+    it had found, instead of starting again at 2^16 and skipping the steps that overflow on the way down."""
+    config = qat.QatConfig(steps=1, batch=1, size=SIZE, checkpoint_every=1, calibration_images=2, amp="fp16")
+    qat.train(images.images, plain_labels, tmp_path, config, weights=weights_path, progress=False)
+    path = tmp_path / "checkpoint.pt"
+    payload = torch.load(path, weights_only=True)
+    assert payload["scaler"]["scale"] in (2.0**16, 2.0**15)  # the first step: the default scale, or one backoff
+    payload["scaler"]["scale"] = 1024.0  # as if the run had backed off six times
+    torch.save(payload, path)
+    config.steps = 2
+    qat.train(images.images, plain_labels, tmp_path, config, weights=weights_path, progress=False)
+    assert qat.read_checkpoint(path)["scaler"]["scale"] in (1024.0, 512.0)
+    config.amp, config.steps = "off", 3  # resumed in float32: no scaler, and none saved
+    qat.train(images.images, plain_labels, tmp_path, config, weights=weights_path, progress=False)
+    assert "scaler" not in qat.read_checkpoint(path)
+
+
 def test_cosine_schedule_anneals_both_learning_rates(trained):
     checkpoint, _ = trained
     config = qat.QatConfig(steps=3, size=SIZE, lr_schedule="cosine")  # as the fixture trained

@@ -15,8 +15,13 @@ from .model_layout import ALL_CONVS
 CHECKPOINT_KIND = "superpoint-dpu-qat"
 
 
-def save_checkpoint(path, model, optimizer=None, step: int = 0, state: Optional[Dict] = None) -> Path:
-    """The model (float weights and fix points), optimizer and loop state, written atomically."""
+def save_checkpoint(
+    path, model, optimizer=None, step: int = 0, state: Optional[Dict] = None, scaler=None
+) -> Path:
+    """The model (float weights and fix points), optimizer, fp16 GradScaler and loop state, written atomically.
+
+    The scaler's state (its scale and growth counter) is kept so that a resumed fp16 run goes on at the scale it had
+    found instead of starting again at 2^16 and skipping steps until it overflows down to it."""
     import torch
 
     payload = {
@@ -31,6 +36,8 @@ def save_checkpoint(path, model, optimizer=None, step: int = 0, state: Optional[
     }
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
+    if scaler is not None:
+        payload["scaler"] = scaler.state_dict()
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     return write_bytes_atomic(path, buffer.getvalue())

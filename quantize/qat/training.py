@@ -156,6 +156,8 @@ def train(
         total=config.steps,
     )
     scaler = grad_scaler(config, device)
+    if scaler is not None and payload is not None and "scaler" in payload:  # not when resumed from another amp
+        scaler.load_state_dict(payload["scaler"])
     for step in bar:
         terms = qat_losses(net, teacher, step_batch(images, labels, step, config, ranks, warp), config, device)
         optimizer.zero_grad()
@@ -168,9 +170,9 @@ def train(
         bar.set_postfix({**{k: f"{v:.3f}" for k, v in row.items()}, "lr": f"{config.lr * factor:.1e}"})
         done = step + 1
         if ranks.main and (done % config.checkpoint_every == 0 or done == config.steps):
-            save_checkpoint(checkpoint, model, optimizer, done, {**state, "history": history})
+            save_checkpoint(checkpoint, model, optimizer, done, {**state, "history": history}, scaler)
     if ranks.main and start == config.steps:
-        save_checkpoint(checkpoint, model, optimizer, config.steps, {**state, "history": history})
+        save_checkpoint(checkpoint, model, optimizer, config.steps, {**state, "history": history}, scaler)
     distributed.barrier(ranks)
     return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), moves)
 
