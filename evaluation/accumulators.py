@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from typing import Dict, List, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from ..runtime.emulation import fix_point_of, with_dpu_rounding
 
@@ -72,8 +73,10 @@ def _codes(values: np.ndarray, fix_point: int) -> np.ndarray:
     return np.clip(np.floor(values * 2.0**fix_point + 0.5), -128, 127)
 
 
-def accumulator_report(model_path, images: Sequence[np.ndarray]) -> List[ConvAccumulators]:
-    """The per-conv report over ``images`` ([H, W] float in [0, 1] at the model's size, or the model's own NCHW)."""
+def accumulator_report(model_path, images: Sequence[np.ndarray], progress: bool = False) -> List[ConvAccumulators]:
+    """The per-conv report over ``images`` ([H, W] float in [0, 1] at the model's size, or the model's own NCHW).
+
+    About 8 s an image at 480x640 on 2 cores (the float64 convs), so ``progress`` shows a bar."""
     import onnx
     import onnxruntime as ort
     import torch
@@ -93,7 +96,7 @@ def accumulator_report(model_path, images: Sequence[np.ndarray]) -> List[ConvAcc
     session = ort.InferenceSession(probe.SerializeToString(), options, providers=["CPUExecutionProvider"])
     names = [o.name for o in session.get_outputs()]
     totals = {s["name"]: [0.0, 0, 0, 0] for s in specs}  # max |acc|, count >= 2^24, outputs, differing codes
-    for image in images:
+    for image in tqdm(images, desc="accumulators", unit="image", disable=not progress):
         feed = (image if image.ndim == 4 else image[None, None]).astype(np.float32)
         got = dict(zip(names, session.run(None, {session.get_inputs()[0].name: feed})))
         for s in specs:
@@ -122,7 +125,7 @@ class OutputBytes:
     desc_bytes: int
 
 
-def compare_emulations(model_path, images: Sequence[np.ndarray]) -> OutputBytes:
+def compare_emulations(model_path, images: Sequence[np.ndarray], progress: bool = False) -> OutputBytes:
     """Run both emulations (integer, and float on the int8 grid) on ``images`` ([H, W] in [0, 1]) and count the
     int8 output codes that differ."""
     from ..runtime.emulation import EmulationBackend
@@ -131,7 +134,7 @@ def compare_emulations(model_path, images: Sequence[np.ndarray]) -> OutputBytes:
     integer = EmulationBackend(model_path)
     floated = EmulationBackend(model_path, arithmetic="float")
     counts = {"semi": [0, 0], "desc": [0, 0]}
-    for image in images:
+    for image in tqdm(images, desc="output bytes", unit="image", disable=not progress):
         x = quantize_input(image, integer.input.fix_point)
         a, b = integer.run(x), floated.run(x)
         for role, c in counts.items():

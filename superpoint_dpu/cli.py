@@ -414,13 +414,13 @@ def cmd_eval_accumulators(args) -> int:
     if not paths:
         raise SuperPointDpuError(f"no images under {', '.join(map(str, args.images))}")
     images = [preprocess(fit_to_size(read_image(p), *size)[0]).image for p in paths]
-    rows = accumulator_report(args.int8, images)
+    rows = accumulator_report(args.int8, images, progress=True)
     print(f"{args.int8.name} at {size[0]}x{size[1]}, {len(images)} image(s):")
     print(format_report(rows))
     above = [r for r in rows if r.fraction_at_or_above_2_24 > 0]
     pixels = sum(r.fraction_at_or_above_2_24 * r.outputs for r in rows) / max(sum(r.outputs for r in rows), 1)
     print(f"convs with an accumulator at or above 2^24: {len(above)} of {len(rows)} ({100 * pixels:.6f} % of outputs)")
-    bytes_ = compare_emulations(args.int8, images)
+    bytes_ = compare_emulations(args.int8, images, progress=True)
     print(
         f"integer emulation against the float path: {bytes_.semi_differing} of {bytes_.semi_bytes} semi and "
         f"{bytes_.desc_differing} of {bytes_.desc_bytes} desc output bytes differ"
