@@ -18,9 +18,9 @@ from ..core.contract import placement_name
 from ..core.errors import ConfigError
 from .paired import compare
 
-# the held-out sets, then the validation sets a recipe is chosen on (KITTI frames: never trained on, never reported
-# as held out; held_out.sh section 10)
-SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v", "kitti_v", "kitti_i")
+# the held-out sets (indoor_x: indoor photographs from outside shared/data, held_out.sh section 11), then the
+# validation sets a recipe is chosen on (KITTI frames: never trained on, never reported as held out; section 10)
+SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v", "indoor_x", "kitti_v", "kitti_i")
 REFERENCES = ("real", "outdoor", "indoor")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
 LABELS = {
@@ -48,6 +48,7 @@ LABELS = {
     "qatcos": "QAT INT8 from `optical`, fidelity, 175 steps on crops, cosine",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
+    "shipped": "the shipped QAT model (the default of `--backend int8`)",
     "qatship": "the shipped QAT model (the default of `--backend int8`), re-targeted",
     "ptq240": "PTQ from `optical`, calibrated at 240x320",
 }

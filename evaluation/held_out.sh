@@ -2,7 +2,8 @@
 # The held-out evaluation of docs/HELD_OUT.md, end to end: the pair sets, every model, every run, then the tables.
 # Usage, from the repository root: bash evaluation/held_out.sh SHARED_DATA OUT
 #   (e.g. ../shared/data out/held_out; about 7 h on 2 cores; outside the venv: SUPERPOINT_DPU=.venv/bin/superpoint-dpu
-#   PYTHON=.venv/bin/python)
+#   PYTHON=.venv/bin/python; section 11 also scores indoor photographs of a magicleap/SuperGluePretrainedNetwork clone
+#   given as SUPERGLUE=PATH)
 # Every step is skipped when its output exists and every eval resumes from its cache, so a stopped run goes on.
 set -euo pipefail
 S=$(realpath "${1:?the shared data folder (images/, homography/, tum/, icl_nuim/, kitti/)}")
@@ -209,3 +210,34 @@ for name in qatopt qatcos; do
       --images "$KITTI" --sensitivity-images 0 --json "$K/fid_${name}.json"
 done
 $B eval tables "$K" --bar prec@3=0.02,H@3=0.03 | tee "$K/tables.md"
+
+# 11. the per-set H@3 verdicts section 8 left open: the same photographs with more views again (illumination 12 per
+# photograph, indoor 48), and 47 indoor photographs from outside shared/data (the ScanNet and TUM fr3 frames of
+# magicleap/SuperGluePretrainedNetwork's assets/, a clone given as SUPERGLUE=PATH; skipped without one; both are
+# measured only, never shipped), each scored with the shipped QAT model (the default of --backend int8) against
+# optical's FP32 in onnxruntime (3x faster than torch on 2 cores; the same weights) (a folder of its own)
+X="$O/decided"
+mkdir -p "$X/pairs" "$X/cache"
+[ -d "$X/pairs/outdoor_i" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$X/pairs/outdoor_i" --per-image 12 --seed 1 --kind illumination
+[ -d "$X/pairs/indoor_v" ] || timed $B pairs make "$S/images/indoor" --out "$X/pairs/indoor_v" --per-image 48 --seed 2 --kind viewpoint
+XSETS="outdoor_i indoor_v"
+if [ -n "${SUPERGLUE:-}" ]; then
+  mkdir -p "$X/indoor_x_images"
+  for f in "$SUPERGLUE"/assets/scannet_sample_images/*.jpg; do ln -sf "$(realpath "$f")" "$X/indoor_x_images/scannet_$(basename "$f")"; done
+  for f in "$SUPERGLUE"/assets/freiburg_sequence/*.png; do ln -sf "$(realpath "$f")" "$X/indoor_x_images/tum_fr3_$(basename "$f")"; done
+  [ -d "$X/pairs/indoor_x" ] || timed $B pairs make "$X/indoor_x_images" --out "$X/pairs/indoor_x" --per-image 12 --seed 3 --kind viewpoint
+  XSETS="$XSETS indoor_x"
+fi
+for set in $XSETS; do
+  [ -f "$X/${set}_fp32.json" ] || timed $B eval hpatches "$X/pairs/$set" --size 480x640 --means-only \
+      --json "$X/${set}_fp32.json" --cache "$X/cache/${set}_fp32" --backend onnx --weights optical
+  [ -f "$X/${set}_shipped.json" ] || timed $B eval hpatches "$X/pairs/$set" --size 480x640 --means-only \
+      --json "$X/${set}_shipped.json" --cache "$X/cache/${set}_shipped" --backend int8 --softmax ps ps-int8
+done
+$B eval tables "$X" --bar prec@3=0.02,H@3=0.03 | tee "$X/tables.md"
+# the noise floor on the indoor pairs (section 7's measure), in a folder of its own
+mkdir -p "$X/noise"
+ln -sf "$X/indoor_v_fp32.json" "$X/noise/indoor_v_fp32.json"
+[ -f "$X/noise/indoor_v_noise0.json" ] || timed $B eval hpatches "$X/pairs/indoor_v" --size 480x640 --means-only \
+    --json "$X/noise/indoor_v_noise0.json" --cache "$X/cache/indoor_v_noise0" --backend onnx --weights optical --grey-noise 0
+$B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
