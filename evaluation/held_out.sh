@@ -241,3 +241,13 @@ ln -sf "$X/indoor_v_fp32.json" "$X/noise/indoor_v_fp32.json"
 [ -f "$X/noise/indoor_v_noise0.json" ] || timed $B eval hpatches "$X/pairs/indoor_v" --size 480x640 --means-only \
     --json "$X/noise/indoor_v_noise0.json" --cache "$X/cache/indoor_v_noise0" --backend onnx --weights optical --grey-noise 0
 $B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
+# FP32 keypoints kept on the new indoor photographs, and where the ICL frames' points go
+SHIP=data/weights/superpoint_optical_qat_int8_480x640.onnx
+if [ -n "${SUPERGLUE:-}" ]; then
+  [ -f "$X/fid_indoor_x_shipped.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 $SHIP \
+      --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_shipped.json"
+fi
+mkdir -p "$X/icl"
+cp -n "$S"/images/indoor/icl_* "$X/icl/"
+[ -f "$X/fid_icl_stages.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 $SHIP --images "$X/icl" \
+    --sensitivity-images 0 --stages --json "$X/fid_icl_stages.json"
