@@ -15,9 +15,7 @@ from .model_layout import ALL_CONVS
 CHECKPOINT_KIND = "superpoint-dpu-qat"
 
 
-def save_checkpoint(
-    path, model, optimizer=None, step: int = 0, state: Optional[Dict] = None, scaler=None
-) -> Path:
+def save_checkpoint(path, model, optimizer=None, step: int = 0, state: Optional[Dict] = None, scaler=None) -> Path:
     """The model (float weights and fix points), optimizer, fp16 GradScaler and loop state, written atomically.
 
     The scaler's state (its scale and growth counter) is kept so that a resumed fp16 run goes on at the scale it had
