@@ -2,8 +2,8 @@
 # The held-out evaluation of docs/HELD_OUT.md, end to end: the pair sets, every model, every run, then the tables.
 # Usage, from the repository root: bash evaluation/held_out.sh SHARED_DATA OUT
 #   (e.g. ../shared/data out/held_out; about 7 h on 2 cores for sections 1-5, section 11 about 90 min; outside the
-#   venv: SUPERPOINT_DPU=.venv/bin/superpoint-dpu #   PYTHON=.venv/bin/python; section 11 also scores indoor photographs of a magicleap/SuperGluePretrainedNetwork clone
-#   given as SUPERGLUE=PATH)
+#   venv: SUPERPOINT_DPU=.venv/bin/superpoint-dpu PYTHON=.venv/bin/python; section 11 also scores indoor
+#   photographs of a magicleap/SuperGluePretrainedNetwork clone given as SUPERGLUE=PATH)
 # Every step is skipped when its output exists and every eval resumes from its cache, so a stopped run goes on.
 set -euo pipefail
 S=$(realpath "${1:?the shared data folder (images/, homography/, tum/, icl_nuim/, kitti/)}")
