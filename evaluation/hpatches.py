@@ -14,8 +14,9 @@ from typing import Iterator, List, Optional, Tuple
 import numpy as np
 
 from ..core.errors import SuperPointDpuError
+from ..core.fixed_point import float2fix
 from ..core.io import read_image
-from ..runtime.preprocess import fit_to_size
+from ..runtime.preprocess import fit_to_size, to_grey_float
 from .homography import read_homography
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
@@ -96,6 +97,19 @@ def noisy_pair(pair: HomographyPair, seed: int) -> HomographyPair:
         return grey_level_noise(image, np.random.default_rng([seed, zlib.crc32(image.tobytes())]))
 
     return HomographyPair(pair.name, noisy(pair.image1), noisy(pair.image2), pair.h)
+
+
+def input_grid_pair(pair: HomographyPair, fix_point: int) -> HomographyPair:
+    """``pair`` with both images as grey float on the DPU's int8 input grid at ``fix_point``: rounded half up to
+    steps of 2**-fix_point and clamped to the int8 codes, as the INT8 model's input. A float model run on them
+    sees that model's input quantisation and nothing else (``fidelity --stages`` measures the same stage on
+    keypoints; this measures it on the pair metrics)."""
+
+    def on_grid(image: np.ndarray) -> np.ndarray:
+        codes = float2fix(to_grey_float(image), fix_point, 8, "DPU_ROUND")
+        return codes.astype(np.float32) * np.float32(2.0**-fix_point)
+
+    return HomographyPair(pair.name, on_grid(pair.image1), on_grid(pair.image2), pair.h)
 
 
 def load_pairs(root, size: Optional[Tuple[int, int]] = None) -> Iterator[HomographyPair]:

@@ -23,7 +23,7 @@ from ..core.contract import PLACEMENT_ALIASES, PLACEMENTS, placement_name
 from ..core.errors import ConfigError
 from ..core.io import write_json_atomic
 from .detector_metrics import CORRECTNESS_THRESHOLDS, aggregate, pair_metrics
-from .hpatches import list_pairs, load_pair, noisy_pair
+from .hpatches import input_grid_pair, list_pairs, load_pair, noisy_pair
 
 DEFAULT_SIZE = (480, 640)
 SUBSETS = {"i_": "illumination", "v_": "viewpoint"}
@@ -51,6 +51,7 @@ class HpatchesReport:
     rows: List[Dict] = field(default_factory=list)
     means: Dict[str, Dict[str, float]] = field(default_factory=dict)
     subsets: Dict[str, Dict[str, Dict[str, float]]] = field(default_factory=dict)
+    input_grid: Optional[int] = None  # the fix point of input_grid_pair's int8 input grid, None: the images as they are
 
     def to_dict(self) -> Dict:
         """Plain JSON: non-finite numbers (no correct detection, no homography) become null."""
@@ -142,6 +143,7 @@ def evaluate_hpatches(
     cache=None,
     grey_noise: Optional[int] = None,
     weights: Optional[str] = None,
+    input_grid: Optional[int] = None,
 ) -> HpatchesReport:
     """Score ``sp`` (a SuperPoint pipeline; set max_keypoints=None so that the top-k comes after the
     shared-points filter) on every pair under ``root`` for each placement.
@@ -151,6 +153,8 @@ def evaluate_hpatches(
     With ``cache`` (a folder) every pair's row is written there atomically as it is done, and a run that was
     interrupted takes up where it stopped. With ``grey_noise`` (a seed) every image is moved by -1, 0 or +1 grey
     level first (``noisy_pair``): the same model on such a run against a clean one is the metrics' noise floor.
+    With ``input_grid`` (a fix point) every image is put on the DPU's int8 input grid first (``input_grid_pair``,
+    after any noise): a float model on such a run against a clean one is what the INT8 input quantisation costs.
     ``weights`` (the SHA-256 of the float weights a torch or onnx backend runs, where no ``model`` names what ran)
     goes into the report and the cache settings, so that a cache never serves rows of other weights; so do the
     pipeline's detection threshold, NMS radius and border."""
@@ -183,6 +187,7 @@ def evaluate_hpatches(
         grey_noise,
         weights,
         detection,
+        input_grid=input_grid,
     )
     cache = _open_cache(
         cache,
@@ -194,6 +199,7 @@ def evaluate_hpatches(
             "top_k": top_k,
             "epsilon": epsilon,
             **({} if grey_noise is None else {"grey_noise": grey_noise}),
+            **({} if input_grid is None else {"input_grid": input_grid}),
             **({} if weights is None else {"weights": weights}),
             **({} if detection is None else {"detection": detection}),
         },
@@ -212,6 +218,8 @@ def evaluate_hpatches(
         key = _image_key(pair.image1)
         if grey_noise is not None:
             pair = noisy_pair(pair, grey_noise)
+        if input_grid is not None:
+            pair = input_grid_pair(pair, input_grid)
         size1, size2 = pair.image1.shape[:2], pair.image2.shape[:2]
         if key not in references:
             references = {key: sp.detect_placements(pair.image1, placements)}  # pairs come sequence by sequence
@@ -253,6 +261,7 @@ def format_report(report: HpatchesReport, per_pair: bool = True) -> str:
         f"points, eps {report.epsilon:g} px, backend {report.backend}"
         + (f" ({report.model})" if report.model else "")
         + ("" if report.grey_noise is None else f", every pixel moved by -1/0/+1 grey level (seed {report.grey_noise})")
+        + ("" if report.input_grid is None else f", images on the int8 input grid at fix point {report.input_grid}")
     ]
     if per_pair:
         lines.append(

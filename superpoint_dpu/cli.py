@@ -469,6 +469,7 @@ def cmd_eval_hpatches(args) -> int:
         cache=args.cache,
         grey_noise=args.grey_noise,
         weights=weights,
+        input_grid=args.input_grid,
     )
     print(format_report(report, per_pair=not args.means_only))
     if args.json:
@@ -1047,6 +1048,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SEED",
         help="move every pixel of both images by -1, 0 or +1 grey level (seeded): compared with a clean run of the "
         "same model (eval compare), the metrics' own noise floor",
+    )
+    e.add_argument(
+        "--input-grid",
+        type=int_at_least(0),
+        metavar="FIX_POINT",
+        help="put both images on the DPU's int8 input grid at this fix point first (7: the shipped INT8 model's): "
+        "a float backend run so, compared with a clean run, is what the INT8 input quantisation alone costs",
     )
     e.add_argument(
         "--cache",

@@ -20,7 +20,7 @@ from superpoint_dpu.evaluation.detector_metrics import (
     visible,
 )
 from superpoint_dpu.evaluation.homography import read_homography, warp_points
-from superpoint_dpu.evaluation.hpatches import list_pairs, load_pair, noisy_pair
+from superpoint_dpu.evaluation.hpatches import input_grid_pair, list_pairs, load_pair, noisy_pair
 from superpoint_dpu.evaluation.hpatches_eval import evaluate_hpatches, format_report, resolve_size
 from superpoint_dpu.runtime.pipeline import Features, SuperPoint
 
@@ -337,3 +337,34 @@ def test_grey_noise_moves_every_image_by_one_level_the_same_way_each_time(tmp_pa
     assert json.dumps(again.to_dict()) == json.dumps(moved.to_dict())
     with pytest.raises(ConfigError, match="holds rows of another run.*grey_noise"):
         evaluate_hpatches(_Counting(), root, size=(240, 320), progress=False, cache=tmp_path / "c")
+
+
+def test_input_grid_puts_every_image_on_the_int8_input_codes(tmp_path):
+    root = _sequences(tmp_path)
+    pair = load_pair(list_pairs(root)[0], (240, 320))
+    grid = input_grid_pair(pair, 7)
+    codes = grid.image1 * 128
+    assert grid.image1.dtype == np.float32 and np.array_equal(codes, np.round(codes)) and np.array_equal(grid.h, pair.h)
+    grey = cv2.cvtColor(pair.image1, cv2.COLOR_BGR2GRAY) if pair.image1.ndim == 3 else pair.image1
+    assert np.array_equal(codes, np.minimum(np.floor(grey / 255.0 * 128 + 0.5), 127))
+    report = evaluate_hpatches(_Counting(), root, size=(240, 320), progress=False, input_grid=7, cache=tmp_path / "c")
+    assert report.input_grid == 7 and "input grid at fix point 7" in format_report(report)
+    with pytest.raises(ConfigError, match="holds rows of another run.*input_grid"):
+        evaluate_hpatches(_Counting(), root, size=(240, 320), progress=False, cache=tmp_path / "c")
+
+
+def test_the_input_grid_changes_nothing_for_the_int8_model_and_something_for_fp32(tmp_path, int8_model, torch_backend):
+    from conftest import INT8_SIZE
+
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+
+    root = _sequences(tmp_path)
+    emulation = SuperPoint(EmulationBackend(int8_model.model))
+    fix_point = emulation.backend.input.fix_point
+    clean, grid = (
+        evaluate_hpatches(emulation, root, size=INT8_SIZE, progress=False, input_grid=g) for g in (None, fix_point)
+    )
+    assert json.dumps(clean.rows) == json.dumps(grid.rows)  # the DPU input sees the same codes either way
+    fp32 = SuperPoint(torch_backend)
+    clean, grid = (evaluate_hpatches(fp32, root, size=INT8_SIZE, progress=False, input_grid=g) for g in (None, 7))
+    assert json.dumps(clean.rows) != json.dumps(grid.rows)
