@@ -42,6 +42,7 @@ class QatExport:
     qonnx_model: Optional[str]
     fix_points: Dict[str, int]
     shifts: List[Dict[str, int]] = field(default_factory=list)
+    detector_bias_codes: int = 0  # codes added to convPb's 64 pixel-class biases (quantize/count_calibration.py)
 
     def to_dict(self) -> Dict:
         return asdict(self)
@@ -365,6 +366,24 @@ def vitis_handoff(model, out_dir: Path) -> Path:
     return out_dir
 
 
+def raise_detector_bias(model, codes: int) -> None:
+    """Put convPb's bias on its int8 grid and add ``codes`` to its 64 pixel-class codes (the dustbin's stays), in
+    the QAT model itself, so that the QDQ model and the Vitis AI hand-off both carry the change
+    (quantize/count_calibration.py says why)."""
+    import torch
+
+    from .count_calibration import PIXEL_CLASSES
+
+    fp = model.fix_points()["convPb.bias"]
+    bias = model.convs["convPb"].bias
+    codes_now = integer_codes(bias.detach().cpu().numpy(), fp, 8).astype(np.int64)
+    codes_now[:PIXEL_CLASSES] += int(codes)
+    if codes_now.min() < -128 or codes_now.max() > 127:
+        raise QuantizationError(f"{codes} more codes on the detector bias leave the int8 range")
+    with torch.no_grad():
+        bias.copy_(torch.from_numpy(codes_now.astype(np.float32) * np.float32(2.0**-fp)))
+
+
 def _activation_order(model) -> List[str]:
     """The quantised activations in forward order (max-pools keep their input's fix point)."""
     from ..models.deployable import BACKBONE, HEADS, POOL_AFTER
@@ -390,9 +409,17 @@ def _producer(tensor: str) -> str:
 
 
 def export_qat(
-    checkpoint, out_dir, height: int, width: int, weights=None, qonnx: Optional[bool] = None, name: Optional[str] = None
+    checkpoint,
+    out_dir,
+    height: int,
+    width: int,
+    weights=None,
+    qonnx: Optional[bool] = None,
+    name: Optional[str] = None,
+    detector_bias_codes: int = 0,
 ) -> QatExport:
-    """Write (a) QDQ ONNX + FP32 reference, (b) the Vitis AI hand-off, (c) QONNX (low-bit by default)."""
+    """Write (a) QDQ ONNX + FP32 reference, (b) the Vitis AI hand-off, (c) QONNX (low-bit by default); with
+    ``detector_bias_codes`` the detector bias raised by that many codes first (``raise_detector_bias``)."""
     import os
     import tempfile
 
@@ -403,6 +430,8 @@ def export_qat(
     check_size(height, width)
     model, payload = load_qat_model(checkpoint)
     model = model.cpu().eval()
+    if detector_bias_codes:
+        raise_detector_bias(model, detector_bias_codes)
     for row in shift_report(model) if model.spec.dpu else []:
         low, high = shift_bias_range(row["shift_cut"])
         if not (SHIFT_CUT_RANGE[0] <= row["shift_cut"] <= SHIFT_CUT_RANGE[1] and low <= row["shift_bias"] <= high):
@@ -440,6 +469,7 @@ def export_qat(
         str(qonnx_path) if qonnx_path else None,
         model.fix_points(),
         shift_report(model),
+        int(detector_bias_codes),
     )
     write_json_atomic(
         out_dir / f"{stem}.qat.json",
@@ -456,6 +486,8 @@ def format_export(report: QatExport) -> str:
     ]
     if report.qonnx_model:
         lines.append(f"QONNX (FINN): {report.qonnx_model}")
+    if report.detector_bias_codes:
+        lines.append(f"detector bias: {report.detector_bias_codes} codes added to the 64 pixel classes (--match-count)")
     lines.append(
         f"{len(report.fix_points)} tensors at int{report.bits}; semi fix point {report.fix_points['semi']}, "
         f"desc {report.fix_points['desc']}"

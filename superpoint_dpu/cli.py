@@ -566,6 +566,33 @@ def cmd_finetune(args) -> int:
     return 0
 
 
+def _match_point_count(args, report, data):
+    """Export again with the fewest detector bias codes that find FP32's mean point count on the training images."""
+    import tempfile
+
+    from .quantize.count_calibration import calibrate_model_file
+    from .quantize.qat_export import export_qat
+
+    images = data.images if tuple(data.images.shape[1:]) == tuple(args.export_size) else None
+    images = images if images is not None else _training_images(args, args.export_size).images
+    with tempfile.TemporaryDirectory() as tmp:
+        result, _ = calibrate_model_file(report.int8_model, f"{tmp}/shifted.onnx", images, weights=args.weights)
+    counts = ", ".join(f"{k}: {n:.1f}" for k, n in enumerate(result.points))
+    print(
+        f"point count on {len(images)} training images: FP32 {result.fp32_points:.1f}, INT8 by detector bias codes "
+        f"added {counts}; exporting with {result.codes}"
+    )
+    if not result.codes:
+        return report
+    return export_qat(
+        report.checkpoint,
+        args.out / "export",
+        *args.export_size,
+        weights=args.weights,
+        detector_bias_codes=result.codes,
+    )
+
+
 def cmd_qat(args) -> int:
     """QAT on one process, or on each rank torchrun starts (`torchrun --nproc-per-node N -m superpoint_dpu qat ...`):
     the labels are made in parallel across the ranks, rank 0 writes the checkpoints, reports and exports."""
@@ -598,6 +625,8 @@ def cmd_qat(args) -> int:
             print(format_result(result) + (f"\n{ranks.world} ranks" if ranks.distributed else ""))
             if not args.no_export:
                 report = export_qat(result.checkpoint, args.out / "export", *args.export_size, weights=args.weights)
+                if args.match_count:
+                    report = _match_point_count(args, report, data)
                 print(format_export(report))
     finally:
         distributed.finish(ranks)
@@ -921,6 +950,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-export",
         action="store_true",
         help="train (or resume) only; the same command without it exports the finished checkpoint",
+    )
+    p.add_argument(
+        "--match-count",
+        action="store_true",
+        help="export with the detector bias raised by the fewest whole codes (0-8) for which the INT8 model finds "
+        "FP32's mean point count on the training images (exact: bias codes only; quantize/count_calibration.py)",
     )
     p.set_defaults(func=cmd_qat)
 

@@ -501,6 +501,9 @@ def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
     assert main([*fidelity, "--batch", "1", "--export-size", "48x64"]) == 0
     assert not (tmp_path / "fid" / "labels").exists()  # the fidelity objective needs no labels
     assert EmulationBackend(tmp_path / "fid" / "export" / "superpoint_qat_int8_48x64.onnx").layers
+    assert main([*fidelity, "--batch", "1", "--export-size", "48x64", "--match-count"]) == 0
+    card = json.loads((tmp_path / "fid" / "export" / "superpoint_qat_int8_48x64.qat.json").read_text())
+    assert 0 <= card["detector_bias_codes"] <= 8
 
 
 def test_photometric_views_change_the_light_not_the_geometry(images, plain_labels):
@@ -521,3 +524,34 @@ def test_photometric_views_change_the_light_not_the_geometry(images, plain_label
     for key in ("h", "valid", "target", "target_warped"):
         np.testing.assert_array_equal(plain[key], lit[key])
     assert not np.array_equal(plain["image"], lit["image"]) and not np.array_equal(plain["warped"], lit["warped"])
+
+
+def test_export_with_detector_bias_codes_moves_the_qdq_model_and_the_vitis_handoff_alike(
+    trained, tmp_path, weights_path
+):
+    import onnx
+
+    from superpoint_dpu.quantize.count_calibration import detector_bias
+
+    checkpoint = trained[0]
+    plain = qat_export.export_qat(checkpoint, tmp_path / "plain", *SIZE, weights=weights_path)
+    raised = qat_export.export_qat(checkpoint, tmp_path / "raised", *SIZE, weights=weights_path, detector_bias_codes=2)
+    assert raised.detector_bias_codes == 2 and "2 codes added" in qat_export.format_export(raised)
+    assert raised.fix_points == plain.fix_points  # bias codes only: no fix point moves
+
+    def codes(report):
+        model = onnx.load(report.int8_model)
+        name = detector_bias(model)
+        return next(onnx.numpy_helper.to_array(t) for t in model.graph.initializer if t.name == name).astype(int)
+
+    a, b = codes(plain), codes(raised)
+    assert np.array_equal(b[:64], a[:64] + 2) and b[64] == a[64]
+    fp = plain.fix_points["convPb.bias"]
+
+    def vitis_bias(report):
+        state = torch.load(f"{report.vitis_dir}/deployable_qat.pth", weights_only=True)
+        return state["convs.convPb.bias"].numpy() * 2.0**fp
+
+    assert np.array_equal(vitis_bias(plain), a) and np.array_equal(vitis_bias(raised), b)
+    with pytest.raises(qat_export.QuantizationError, match="int8 range"):
+        qat_export.export_qat(checkpoint, tmp_path / "far", *SIZE, weights=weights_path, detector_bias_codes=400)
