@@ -20,8 +20,8 @@ from .paired import compare
 
 # the held-out sets (indoor_x: indoor photographs from outside shared/data, held_out.sh section 11), then the
 # validation sets a recipe is chosen on (KITTI frames: never trained on, never reported as held out; section 10)
-SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v", "indoor_x", "kitti_v", "kitti_i")
-REFERENCES = ("real", "outdoor", "indoor")
+SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v", "indoor_x", "kitti_v", "kitti_i", "val_indoor")
+REFERENCES = ("real", "outdoor", "indoor", "kitti")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
 LABELS = {
     "fp32": "FP32",
@@ -46,8 +46,11 @@ LABELS = {
     "ptqopt": "PTQ from `optical`",
     "qatopt": "QAT INT8 from `optical`, fidelity, 175 steps on crops",
     "qatcos": "QAT INT8 from `optical`, fidelity, 175 steps on crops, cosine",
+    "qat350": "QAT INT8 from `optical`, fidelity, 350 steps on crops, cosine",
+    "qat350c": "the same, detector bias +2 codes (point count matched on the training images)",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
+    "in7": "FP32 (`optical`) on the int8 input grid at fix point 7",
     "shipped": "the shipped QAT model (the default of `--backend int8`)",
     "qatship": "the shipped QAT model (the default of `--backend int8`), re-targeted",
     "ptq240": "PTQ from `optical`, calibrated at 240x320",

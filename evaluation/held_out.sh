@@ -240,7 +240,6 @@ mkdir -p "$X/noise"
 ln -sf "$X/indoor_v_fp32.json" "$X/noise/indoor_v_fp32.json"
 [ -f "$X/noise/indoor_v_noise0.json" ] || timed $B eval hpatches "$X/pairs/indoor_v" --size 480x640 --means-only \
     --json "$X/noise/indoor_v_noise0.json" --cache "$X/cache/indoor_v_noise0" --backend onnx --weights optical --grey-noise 0
-$B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
 # FP32 keypoints kept on the new indoor photographs, and where the ICL frames' points go
 SHIP=data/weights/superpoint_optical_qat_int8_480x640.onnx
 if [ -n "${SUPERGLUE:-}" ]; then
@@ -251,3 +250,89 @@ mkdir -p "$X/icl"
 cp -n "$S"/images/indoor/icl_* "$X/icl/"
 [ -f "$X/fid_icl_stages.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 $SHIP --images "$X/icl" \
     --sensitivity-images 0 --stages --json "$X/fid_icl_stages.json"
+
+# the INT8 input grid's own cost on the indoor pairs: optical's FP32 on the images put on the grid at fix point 7
+# (the shipped model's), against its clean run (in the noise folder: eval tables pairs it with indoor_v_fp32)
+[ -f "$X/noise/indoor_v_in7.json" ] || timed $B eval hpatches "$X/pairs/indoor_v" --size 480x640 --means-only \
+    --json "$X/noise/indoor_v_in7.json" --cache "$X/cache/indoor_v_in7" --backend onnx --weights optical --input-grid 7
+$B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
+
+# 12. a longer QAT run, and the same with its point count matched, chosen on indoor photographs: 42 indoor
+# photographs from ten public repositories, none in shared/data and none trained on here (evaluation/val_indoor.txt
+# lists each with its sha256 and origin; a folder of them as VAL_INDOOR=PATH, checked against the list; skipped
+# without one; measured only: several are non-commercial), 12 views each (504 pairs, seed 11), with section 10's
+# KITTI pairs. The candidates: the shipped recipe at 350 steps (qat350), and that checkpoint exported with
+# --match-count (qat350c), against the shipped model; then on section 11's held-out sets and section 8's outdoor
+# viewpoint and real pairs. docs/HELD_OUT.md has the rule, written before each candidate's first result.
+if [ -n "${VAL_INDOOR:-}" ]; then
+  V="$O/validation_indoor"
+  mkdir -p "$V/cache" "$V/refs" "$P/qat350c"
+  grep -v '^#' evaluation/val_indoor.txt | awk '{print $1"  "$2}' | (cd "$VAL_INDOOR" && sha256sum -c --quiet)
+  [ -d "$V/pairs/val_indoor" ] || timed $B pairs make "$VAL_INDOOR" --out "$V/pairs/val_indoor" --per-image 12 --seed 11 --kind viewpoint
+  for set in kitti_v kitti_i; do ln -sfn "$K/pairs/$set" "$V/pairs/$set"; done
+  for d in "$V"/pairs/val_indoor/*/; do cp -n "$d"/1.png "$V/refs/$(basename "$d").png"; done
+  # shellcheck disable=SC2086
+  [ -f "$P/qat350/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
+      "$S/images" --out "$P/qat350" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350
+  cp -n "$P/qat350/checkpoint.pt" "$P/qat350c/"
+  # shellcheck disable=SC2086
+  [ -f "$P/qat350c/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
+      "$S/images" --out "$P/qat350c" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
+      --match-count
+  declare -A CAND=([qatcos]="$SHIP" [qat350]="$P/qat350/export/superpoint_qat_int8_480x640.onnx"
+                   [qat350c]="$P/qat350c/export/superpoint_qat_int8_480x640.onnx")
+  for set in val_indoor kitti_v kitti_i; do
+    [ -f "$V/${set}_fp32.json" ] || timed $B eval hpatches "$V/pairs/$set" --size 480x640 --means-only \
+        --json "$V/${set}_fp32.json" --cache "$V/cache/${set}_fp32" --backend onnx --weights optical
+    for name in "${!CAND[@]}"; do
+      [ -f "$V/${set}_${name}.json" ] || timed $B eval hpatches "$V/pairs/$set" --size 480x640 --means-only \
+          --json "$V/${set}_${name}.json" --cache "$V/cache/${set}_${name}" --backend int8 --model "${CAND[$name]}" \
+          --softmax ps ps-int8
+    done
+  done
+  for name in "${!CAND[@]}"; do
+    [ -f "$V/fid_indoor_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+        --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_${name}.json"
+    [ -f "$V/fid_kitti_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+        --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_${name}.json"
+  done
+  $B eval tables "$V" --bar prec@3=0.02,H@3=0.03 | tee "$V/tables.md"
+  # the held-out scores of both candidates: section 11's sets (beside the shipped model's runs there), then section
+  # 8's outdoor viewpoint pairs and the real pairs against optical's FP32 in onnxruntime (a folder of its own)
+  for set in $XSETS; do
+    for name in qat350 qat350c; do
+      [ -f "$X/${set}_${name}.json" ] || timed $B eval hpatches "$X/pairs/$set" --size 480x640 --means-only \
+          --json "$X/${set}_${name}.json" --cache "$X/cache/${set}_${name}" --backend int8 --model "${CAND[$name]}" \
+          --softmax ps ps-int8
+    done
+  done
+  $B eval tables "$X" --bar prec@3=0.02,H@3=0.03 | tee "$X/tables.md"
+  Y="$O/decided_outdoor"
+  mkdir -p "$Y/cache" "$Y/refs/real" "$Y/refs/outdoor" "$Y/refs/indoor"
+  declare -A YSETS=([real]="$S/homography" [outdoor_v]="$M/pairs/outdoor_v")
+  for set in real outdoor_v; do
+    [ -f "$Y/${set}_fp32.json" ] || timed $B eval hpatches "${YSETS[$set]}" --size 480x640 --means-only \
+        --json "$Y/${set}_fp32.json" --cache "$Y/cache/${set}_fp32" --backend onnx --weights optical
+    for name in "${!CAND[@]}"; do
+      [ -f "$Y/${set}_${name}.json" ] || timed $B eval hpatches "${YSETS[$set]}" --size 480x640 --means-only \
+          --json "$Y/${set}_${name}.json" --cache "$Y/cache/${set}_${name}" --backend int8 --model "${CAND[$name]}" \
+          --softmax ps ps-int8
+    done
+  done
+  for d in "$M"/pairs/outdoor_v/*/; do cp -n "$d"/1.png "$Y/refs/outdoor/$(basename "$d").png"; done
+  for d in "$X"/pairs/indoor_v/*/; do cp -n "$d"/1.png "$Y/refs/indoor/$(basename "$d").png"; done
+  for d in "$S"/homography/*/; do cp -n "$d"/1.* "$Y/refs/real/$(basename "$d")_$(basename "$d"/1.*)"; done
+  for r in real outdoor indoor; do
+    for name in "${!CAND[@]}"; do
+      [ -f "$Y/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+          --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_${name}.json"
+    done
+  done
+  for name in qat350 qat350c; do
+    if [ -n "${SUPERGLUE:-}" ]; then
+      [ -f "$X/fid_indoor_x_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+          --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_${name}.json"
+    fi
+  done
+  $B eval tables "$Y" --bar prec@3=0.02,H@3=0.03 | tee "$Y/tables.md"
+fi
