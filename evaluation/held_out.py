@@ -21,7 +21,7 @@ from .paired import compare
 # the held-out sets (indoor_x: indoor photographs from outside shared/data, held_out.sh section 11), then the
 # validation sets a recipe is chosen on (KITTI frames: never trained on, never reported as held out; section 10)
 SETS = ("real", "outdoor_v", "outdoor_i", "indoor_v", "indoor_x", "kitti_v", "kitti_i", "val_indoor")
-REFERENCES = ("real", "outdoor", "indoor", "kitti")
+REFERENCES = ("real", "outdoor", "indoor", "indoor_x", "kitti")
 # What the names of evaluation/held_out.sh stand for; other names are shown as they are.
 LABELS = {
     "fp32": "FP32",
@@ -204,6 +204,12 @@ def _interval(keypoints: Dict) -> str:
     return f" [{low:.3f}, {high:.3f}]" if low is not None else ""
 
 
+def _reference(path: Path) -> str:
+    """The reference set a fid_<reference>_<model>.json report is of: the longest name that fits (indoor_x, not
+    indoor, for fid_indoor_x_shipped.json)."""
+    return max((r for r in REFERENCES if path.stem.startswith(f"fid_{r}_")), key=len, default="")
+
+
 def kept_table(folder: Path) -> List[str]:
     lines = [
         "| references | model | FP32 points with an INT8 point within 1 [95 % over the images] / 3 px (10th "
@@ -213,7 +219,7 @@ def kept_table(folder: Path) -> List[str]:
         "|---|---|---|---|---|---|",
     ]
     for r in REFERENCES:
-        names = {p: p.stem[len(r) + 5 :] for p in folder.glob(f"fid_{r}_*.json") if p.is_file()}
+        names = {p: p.stem[len(r) + 5 :] for p in folder.glob(f"fid_{r}_*.json") if p.is_file() and _reference(p) == r}
         for path in sorted(names, key=lambda p: _order(names[p])):
             report = json.loads(path.read_text())
             k, c = report["keypoints"], report["descriptor_cosine"]

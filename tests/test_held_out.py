@@ -66,3 +66,23 @@ def test_tables_need_fp32_reports(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # a missing folder: argparse's error, before any work
         main(["eval", "tables", str(tmp_path / "nothing")])
     assert exc.value.code == 2 and "does not exist" in capsys.readouterr().err
+
+
+def test_the_kept_table_tells_indoor_x_from_indoor(tmp_path):
+    _report(tmp_path / "real_fp32.json", {"torch ps": [_entry(1.0, 0.8, 100)] * 8})
+    for name, kept in (("fid_indoor_shipped", 0.894), ("fid_indoor_x_shipped", 0.848)):
+        report = {
+            "images": 41,
+            "keypoints": {
+                "fp32_within_1px": kept,
+                "fp32_within_3px": 0.9,
+                "int8_within_1px": 0.8,
+                "int8_within_3px": 0.9,
+            },
+            "descriptor_cosine": {"median": 0.987},
+        }
+        (tmp_path / f"{name}.json").write_text(json.dumps(report))
+    lines = [line for line in tables(tmp_path).splitlines() if line.startswith("| indoor")]
+    assert len(lines) == 2
+    assert lines[0].startswith("| indoor (41) | the shipped QAT model") and "0.894" in lines[0]
+    assert lines[1].startswith("| indoor_x (41) | the shipped QAT model") and "0.848" in lines[1]
