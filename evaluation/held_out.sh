@@ -265,6 +265,11 @@ $B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
 # --match-count (qat350c), against the shipped model; then on section 11's held-out sets and section 8's outdoor
 # viewpoint and real pairs. docs/HELD_OUT.md has the rule, written before each candidate's first result.
 if [ -n "${VAL_INDOOR:-}" ]; then
+  # FOLDER SET PAIRS: optical's FP32 in onnxruntime; FOLDER SET PAIRS NAME: the candidate NAME, both placements
+  fp32_run() { [ -f "$1/$2_fp32.json" ] || timed $B eval hpatches "$3" --size 480x640 --means-only \
+      --json "$1/$2_fp32.json" --cache "$1/cache/$2_fp32" --backend onnx --weights optical; }
+  int8_run() { [ -f "$1/$2_$4.json" ] || timed $B eval hpatches "$3" --size 480x640 --means-only \
+      --json "$1/$2_$4.json" --cache "$1/cache/$2_$4" --backend int8 --model "${CAND[$4]}" --softmax ps ps-int8; }
   V="$O/validation_indoor"
   mkdir -p "$V/cache" "$V/refs" "$P/qat350c"
   grep -v '^#' evaluation/val_indoor.txt | awk '{print $1"  "$2}' | (cd "$VAL_INDOOR" && sha256sum -c --quiet)
@@ -282,12 +287,9 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   declare -A CAND=([qatcos]="$SHIP" [qat350]="$P/qat350/export/superpoint_qat_int8_480x640.onnx"
                    [qat350c]="$P/qat350c/export/superpoint_qat_int8_480x640.onnx")
   for set in val_indoor kitti_v kitti_i; do
-    [ -f "$V/${set}_fp32.json" ] || timed $B eval hpatches "$V/pairs/$set" --size 480x640 --means-only \
-        --json "$V/${set}_fp32.json" --cache "$V/cache/${set}_fp32" --backend onnx --weights optical
+    fp32_run "$V" "$set" "$V/pairs/$set"
     for name in "${!CAND[@]}"; do
-      [ -f "$V/${set}_${name}.json" ] || timed $B eval hpatches "$V/pairs/$set" --size 480x640 --means-only \
-          --json "$V/${set}_${name}.json" --cache "$V/cache/${set}_${name}" --backend int8 --model "${CAND[$name]}" \
-          --softmax ps ps-int8
+      int8_run "$V" "$set" "$V/pairs/$set" "$name"
     done
   done
   for name in "${!CAND[@]}"; do
@@ -301,9 +303,7 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   # 8's outdoor viewpoint pairs and the real pairs against optical's FP32 in onnxruntime (a folder of its own)
   for set in $XSETS; do
     for name in qat350 qat350c; do
-      [ -f "$X/${set}_${name}.json" ] || timed $B eval hpatches "$X/pairs/$set" --size 480x640 --means-only \
-          --json "$X/${set}_${name}.json" --cache "$X/cache/${set}_${name}" --backend int8 --model "${CAND[$name]}" \
-          --softmax ps ps-int8
+      int8_run "$X" "$set" "$X/pairs/$set" "$name"
     done
   done
   $B eval tables "$X" --bar prec@3=0.02,H@3=0.03 | tee "$X/tables.md"
@@ -311,12 +311,9 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   mkdir -p "$Y/cache" "$Y/refs/real" "$Y/refs/outdoor" "$Y/refs/indoor"
   declare -A YSETS=([real]="$S/homography" [outdoor_v]="$M/pairs/outdoor_v")
   for set in real outdoor_v; do
-    [ -f "$Y/${set}_fp32.json" ] || timed $B eval hpatches "${YSETS[$set]}" --size 480x640 --means-only \
-        --json "$Y/${set}_fp32.json" --cache "$Y/cache/${set}_fp32" --backend onnx --weights optical
+    fp32_run "$Y" "$set" "${YSETS[$set]}"
     for name in "${!CAND[@]}"; do
-      [ -f "$Y/${set}_${name}.json" ] || timed $B eval hpatches "${YSETS[$set]}" --size 480x640 --means-only \
-          --json "$Y/${set}_${name}.json" --cache "$Y/cache/${set}_${name}" --backend int8 --model "${CAND[$name]}" \
-          --softmax ps ps-int8
+      int8_run "$Y" "$set" "${YSETS[$set]}" "$name"
     done
   done
   for d in "$M"/pairs/outdoor_v/*/; do cp -n "$d"/1.png "$Y/refs/outdoor/$(basename "$d").png"; done

@@ -85,16 +85,15 @@ def mean_points(detect: Callable[[np.ndarray], int], images: Sequence[np.ndarray
     return float(np.mean([detect(image) for image in images]))
 
 
-def calibrate_model_file(int8_model, out, images: Sequence[np.ndarray], weights=None, max_codes: int = 8):
+def calibrate_model_file(int8_model, images: Sequence[np.ndarray], weights=None, max_codes: int = 8):
     """``calibrate_point_count`` of the INT8 QDQ model file ``int8_model`` on ``images`` (grey [0, 1] arrays at
-    its size) against the FP32 network of ``weights`` (`ps`, no top-k), the result written atomically to ``out``.
-    Returns (CountCalibration, out)."""
+    its size) against the FP32 network of ``weights`` (`ps`, no top-k). The caller exports the chosen codes
+    (``qat_export.export_qat(..., detector_bias_codes=)``), so that the Vitis AI hand-off carries them too."""
     import tempfile
     from pathlib import Path
 
     import onnx
 
-    from ..core.io import write_bytes_atomic
     from ..runtime.backends import make_backend
     from ..runtime.emulation import EmulationBackend
     from ..runtime.pipeline import SuperPoint
@@ -112,5 +111,4 @@ def calibrate_model_file(int8_model, out, images: Sequence[np.ndarray], weights=
 
         source = onnx.load(str(int8_model))
         result = calibrate_point_count(source, count, fp32, max_codes)
-    write_bytes_atomic(out, shift_detector_bias(source, result.codes).SerializeToString())
-    return result, Path(out)
+    return result

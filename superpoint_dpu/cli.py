@@ -568,15 +568,12 @@ def cmd_finetune(args) -> int:
 
 def _match_point_count(args, report, data):
     """Export again with the fewest detector bias codes that find FP32's mean point count on the training images."""
-    import tempfile
-
     from .quantize.count_calibration import calibrate_model_file
     from .quantize.qat_export import export_qat
 
     images = data.images if tuple(data.images.shape[1:]) == tuple(args.export_size) else None
     images = images if images is not None else _training_images(args, args.export_size).images
-    with tempfile.TemporaryDirectory() as tmp:
-        result, _ = calibrate_model_file(report.int8_model, f"{tmp}/shifted.onnx", images, weights=args.weights)
+    result = calibrate_model_file(report.int8_model, images, weights=args.weights)
     counts = ", ".join(f"{k}: {n:.1f}" for k, n in enumerate(result.points))
     print(
         f"point count on {len(images)} training images: FP32 {result.fp32_points:.1f}, INT8 by detector bias codes "
