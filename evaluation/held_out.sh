@@ -107,7 +107,8 @@ P="$O/optical_int8"
 mkdir -p "$P/cache"
 [ -f "$P/ptq_int8.onnx" ] || timed $B quantize --images data/tum_fr2_desk --height 480 --width 640 --weights optical \
     --out "$P/ptq_int8.onnx"
-# the model shipped until 2026-12-21 (constant learning rate) and the one shipped since (cosine, the default since)
+# the model shipped until the morning of 2026-12-21 (constant learning rate) and the one shipped until its evening
+# (cosine, the default since); section 12 makes the model shipped since (qat350c)
 # shellcheck disable=SC2086
 [ -f "$P/qat/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
     "$S/images" --out "$P/qat" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 175 \
@@ -176,7 +177,7 @@ T="$O/at_240x320"
 mkdir -p "$T/cache"
 PTQ240=$(${PYTHON:-python} -c "from superpoint_dpu.quantize.ptq import cached_int8_model as c; print(c('optical', 240, 320))")
 FORMER240=$(${PYTHON:-python} -c "from superpoint_dpu.quantize.resize import resize_model as r
-print(r('$P/qat/export/superpoint_qat_int8_480x640.onnx', 240, 320))")  # qatopt, shipped until 2026-12-21
+print(r('$P/qatcos/export/superpoint_qat_int8_480x640.onnx', 240, 320))")  # qatcos, shipped before qat350c
 for set in real outdoor_v outdoor_i indoor_v; do
   small() { local name=$1; shift
     [ -f "$T/${set}_${name}.json" ] || timed $B eval hpatches "${SETS[$set]}" --size 240x320 --means-only \
@@ -184,7 +185,7 @@ for set in real outdoor_v outdoor_i indoor_v; do
   small fp32 --backend torch --weights optical
   small qatship --backend int8 --softmax ps ps-int8
   small ptq240 --backend int8 --model "$PTQ240" --softmax ps ps-int8
-  small qatopt --backend int8 --model "$FORMER240" --softmax ps ps-int8
+  small qatcos --backend int8 --model "$FORMER240" --softmax ps ps-int8
 done
 $B eval tables "$T" --bar prec@3=0.02,H@3=0.03 | tee "$T/tables.md"
 

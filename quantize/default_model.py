@@ -2,7 +2,7 @@
 
 For the shipped ``optical`` weights it is the shipped QAT model (core/artifacts.PROJECT_INT8_MODELS; model card
 data/weights/superpoint_optical_qat_int8_480x640.json): of the recipes measured on the held-out pairs it keeps the
-most of FP32 (docs/HELD_OUT.md), and a user gets it without the 30-60 CPU minutes of training. It is copied into
+most of FP32 (docs/HELD_OUT.md), and a user gets it without the hour of CPU training it took. It is copied into
 the artifact cache once and re-targeted there to the size asked for (quantize/resize.py: same fix points, exact).
 For any other weights it is the PTQ default recipe, quantised once on the bundled TUM frames
 (quantize/ptq.cached_int8_model).
