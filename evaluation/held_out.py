@@ -49,6 +49,8 @@ LABELS = {
     "qat350": "QAT INT8 from `optical`, fidelity, 350 steps on crops, cosine",
     "qat350c": "the same, detector bias +2 codes (point count matched on the training images)",
     "qats1c": "the qat350c recipe (350 steps, --match-count) at --seed 1",
+    "qats2c": "the qat350c recipe (350 steps, --match-count) at --seed 2",
+    "qats1": "the --seed 1 run exported without --match-count (no bias codes)",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
     "in7": "FP32 (`optical`) on the int8 input grid at fix point 7",
