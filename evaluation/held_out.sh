@@ -215,10 +215,12 @@ $B eval tables "$K" --bar prec@3=0.02,H@3=0.03 | tee "$K/tables.md"
 # 11. the per-set H@3 verdicts section 8 left open: the same photographs with more views again (illumination 12 per
 # photograph, indoor 48), and 47 indoor photographs from outside shared/data (the ScanNet and TUM fr3 frames of
 # magicleap/SuperGluePretrainedNetwork's assets/, a clone given as SUPERGLUE=PATH; skipped without one; both are
-# measured only, never shipped), each scored with the shipped QAT model (the default of --backend int8) against
+# measured only, never shipped), each scored with the QAT model shipped then (qatcos, below) against
 # optical's FP32 in onnxruntime (3x faster than torch on 2 cores; the same weights) (a folder of its own)
 X="$O/decided"
 mkdir -p "$X/pairs" "$X/cache"
+# the model shipped when sections 11 and 12 ran (qatcos, section 6); the default of --backend int8 is qat350c since
+FORMER="$P/qatcos/export/superpoint_qat_int8_480x640.onnx"
 [ -d "$X/pairs/outdoor_i" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$X/pairs/outdoor_i" --per-image 12 --seed 1 --kind illumination
 [ -d "$X/pairs/indoor_v" ] || timed $B pairs make "$S/images/indoor" --out "$X/pairs/indoor_v" --per-image 48 --seed 2 --kind viewpoint
 XSETS="outdoor_i indoor_v"
@@ -233,7 +235,8 @@ for set in $XSETS; do
   [ -f "$X/${set}_fp32.json" ] || timed $B eval hpatches "$X/pairs/$set" --size 480x640 --means-only \
       --json "$X/${set}_fp32.json" --cache "$X/cache/${set}_fp32" --backend onnx --weights optical
   [ -f "$X/${set}_shipped.json" ] || timed $B eval hpatches "$X/pairs/$set" --size 480x640 --means-only \
-      --json "$X/${set}_shipped.json" --cache "$X/cache/${set}_shipped" --backend int8 --softmax ps ps-int8
+      --json "$X/${set}_shipped.json" --cache "$X/cache/${set}_shipped" --backend int8 --model "$FORMER" \
+      --softmax ps ps-int8
 done
 $B eval tables "$X" --bar prec@3=0.02,H@3=0.03 | tee "$X/tables.md"
 # the noise floor on the indoor pairs (section 7's measure), in a folder of its own
@@ -242,14 +245,13 @@ ln -sf "$X/indoor_v_fp32.json" "$X/noise/indoor_v_fp32.json"
 [ -f "$X/noise/indoor_v_noise0.json" ] || timed $B eval hpatches "$X/pairs/indoor_v" --size 480x640 --means-only \
     --json "$X/noise/indoor_v_noise0.json" --cache "$X/cache/indoor_v_noise0" --backend onnx --weights optical --grey-noise 0
 # FP32 keypoints kept on the new indoor photographs, and where the ICL frames' points go
-SHIP=data/weights/superpoint_optical_qat_int8_480x640.onnx
 if [ -n "${SUPERGLUE:-}" ]; then
-  [ -f "$X/fid_indoor_x_shipped.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 $SHIP \
+  [ -f "$X/fid_indoor_x_shipped.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "$FORMER" \
       --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_shipped.json"
 fi
 mkdir -p "$X/icl"
 cp -n "$S"/images/indoor/icl_* "$X/icl/"
-[ -f "$X/fid_icl_stages.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 $SHIP --images "$X/icl" \
+[ -f "$X/fid_icl_stages.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "$FORMER" --images "$X/icl" \
     --sensitivity-images 0 --stages --json "$X/fid_icl_stages.json"
 
 # the INT8 input grid's own cost on the indoor pairs: optical's FP32 on the images put on the grid at fix point 7
@@ -264,7 +266,9 @@ $B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
 # without one; measured only: several are non-commercial), 12 views each (504 pairs, seed 11), with section 10's
 # KITTI pairs. The candidates: the shipped recipe at 350 steps (qat350), and that checkpoint exported with
 # --match-count (qat350c), against the shipped model; then on section 11's held-out sets and section 8's outdoor
-# viewpoint and real pairs. docs/HELD_OUT.md has the rule, written before each candidate's first result.
+# viewpoint and real pairs. Then qat350c's recipe at --seed 1 and 2 (qats1c, qats2c), and seed 1 exported without
+# --match-count (qats1, information only), on the validation only: no held-out set scored them (docs/HELD_OUT.md, "A
+# second seed"). docs/HELD_OUT.md has the rule, written before each candidate's first result.
 if [ -n "${VAL_INDOOR:-}" ]; then
   # FOLDER SET PAIRS: optical's FP32 in onnxruntime; FOLDER SET PAIRS NAME: the candidate NAME, both placements
   fp32_run() { [ -f "$1/$2_fp32.json" ] || timed $B eval hpatches "$3" --size 480x640 --means-only \
@@ -285,8 +289,21 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   [ -f "$P/qat350c/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
       "$S/images" --out "$P/qat350c" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
       --match-count
-  declare -A CAND=([qatcos]="$SHIP" [qat350]="$P/qat350/export/superpoint_qat_int8_480x640.onnx"
+  for seed in 1 2; do
+    # shellcheck disable=SC2086
+    [ -f "$P/qats${seed}c/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude \
+        "$S/homography" "$S/images" --out "$P/qats${seed}c" --weights optical --bits 8 --objective fidelity \
+        --image-size 480x640 --steps 350 --match-count --seed $seed
+  done
+  # seed 1's checkpoint exported without --match-count (information only)
+  mkdir -p "$P/qats1" && cp -n "$P/qats1c/checkpoint.pt" "$P/qats1/"
+  # shellcheck disable=SC2086
+  [ -f "$P/qats1/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
+      "$S/images" --out "$P/qats1" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
+      --seed 1
+  declare -A CAND=([qatcos]="$FORMER" [qat350]="$P/qat350/export/superpoint_qat_int8_480x640.onnx"
                    [qat350c]="$P/qat350c/export/superpoint_qat_int8_480x640.onnx")
+  for name in qats1c qats2c qats1; do CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"; done
   for set in val_indoor kitti_v kitti_i; do
     fp32_run "$V" "$set" "$V/pairs/$set"
     for name in "${!CAND[@]}"; do
@@ -313,7 +330,7 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   declare -A YSETS=([real]="$S/homography" [outdoor_v]="$M/pairs/outdoor_v")
   for set in real outdoor_v; do
     fp32_run "$Y" "$set" "${YSETS[$set]}"
-    for name in "${!CAND[@]}"; do
+    for name in qatcos qat350 qat350c; do
       int8_run "$Y" "$set" "${YSETS[$set]}" "$name"
     done
   done
@@ -321,7 +338,7 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   for d in "$X"/pairs/indoor_v/*/; do cp -n "$d"/1.png "$Y/refs/indoor/$(basename "$d").png"; done
   for d in "$S"/homography/*/; do cp -n "$d"/1.* "$Y/refs/real/$(basename "$d")_$(basename "$d"/1.*)"; done
   for r in real outdoor indoor; do
-    for name in "${!CAND[@]}"; do
+    for name in qatcos qat350 qat350c; do
       [ -f "$Y/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
           --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_${name}.json"
     done
