@@ -51,6 +51,8 @@ LABELS = {
     "qats1c": "the qat350c recipe (350 steps, --match-count) at --seed 1",
     "qats2c": "the qat350c recipe (350 steps, --match-count) at --seed 2",
     "qats1": "the --seed 1 run exported without --match-count (no bias codes)",
+    "qat350n": "qat350c with one bias code fewer (the nearest-count rule: 1 code)",
+    "qats2": "qats2c with one bias code fewer (the nearest-count rule: no codes)",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
     "in7": "FP32 (`optical`) on the int8 input grid at fix point 7",

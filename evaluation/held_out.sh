@@ -267,8 +267,9 @@ $B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
 # KITTI pairs. The candidates: the shipped recipe at 350 steps (qat350), and that checkpoint exported with
 # --match-count (qat350c), against the shipped model; then on section 11's held-out sets and section 8's outdoor
 # viewpoint and real pairs. Then qat350c's recipe at --seed 1 and 2 (qats1c, qats2c), and seed 1 exported without
-# --match-count (qats1, information only), on the validation only: no held-out set scored them (docs/HELD_OUT.md, "A
-# second seed"). docs/HELD_OUT.md has the rule, written before each candidate's first result.
+# --match-count (qats1, information only), and the nearest-count rule on seeds 0 and 2 (qat350n, qats2), on the
+# validation only: no held-out set scored them (docs/HELD_OUT.md, "A second seed", "A nearest-count rule").
+# docs/HELD_OUT.md has the rule, written before each candidate's first result.
 if [ -n "${VAL_INDOOR:-}" ]; then
   # FOLDER SET PAIRS: optical's FP32 in onnxruntime; FOLDER SET PAIRS NAME: the candidate NAME, both placements
   fp32_run() { [ -f "$1/$2_fp32.json" ] || timed $B eval hpatches "$3" --size 480x640 --means-only \
@@ -304,6 +305,14 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   declare -A CAND=([qatcos]="$FORMER" [qat350]="$P/qat350/export/superpoint_qat_int8_480x640.onnx"
                    [qat350c]="$P/qat350c/export/superpoint_qat_int8_480x640.onnx")
   for name in qats1c qats2c qats1; do CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"; done
+  # the nearest-count rule (docs/HELD_OUT.md, "A nearest-count rule over the three seeds"; validation only): one code
+  # fewer than --match-count took, removed from the exported file (byte for byte the export with that many codes)
+  for pair in qat350n:qat350c qats2:qats2c; do
+    name=${pair%%:*}; mkdir -p "$P/$name"; CAND[$name]="$P/$name/superpoint_qat_int8_480x640.onnx"
+    [ -f "${CAND[$name]}" ] || ${PYTHON:-python} -c "import onnx, sys
+from superpoint_dpu.quantize.count_calibration import shift_detector_bias as s
+onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[${pair#*:}]}" "${CAND[$name]}"
+  done
   for set in val_indoor kitti_v kitti_i; do
     fp32_run "$V" "$set" "$V/pairs/$set"
     for name in "${!CAND[@]}"; do
