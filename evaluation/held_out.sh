@@ -219,7 +219,8 @@ $B eval tables "$K" --bar prec@3=0.02,H@3=0.03 | tee "$K/tables.md"
 # optical's FP32 in onnxruntime (3x faster than torch on 2 cores; the same weights) (a folder of its own)
 X="$O/decided"
 mkdir -p "$X/pairs" "$X/cache"
-# the model shipped when sections 11 and 12 ran (qatcos, section 6); the default of --backend int8 is qat350c since
+# the model shipped when sections 11 and 12 ran (qatcos, section 6); qat350c is the default of --backend int8 since
+# 2026-12-21 evening (section 12)
 FORMER="$P/qatcos/export/superpoint_qat_int8_480x640.onnx"
 [ -d "$X/pairs/outdoor_i" ] || timed $B pairs make "$S/images/magsac_scenes" --out "$X/pairs/outdoor_i" --per-image 12 --seed 1 --kind illumination
 [ -d "$X/pairs/indoor_v" ] || timed $B pairs make "$S/images/indoor" --out "$X/pairs/indoor_v" --per-image 48 --seed 2 --kind viewpoint
