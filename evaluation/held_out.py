@@ -12,7 +12,7 @@ weights, SIFT, ORB) against FP32 the same way; and the FP32 keypoints kept per r
 
 import json
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 from ..core.contract import placement_name
 from ..core.errors import ConfigError
@@ -129,10 +129,12 @@ def means_table(folder: Path) -> List[str]:
     return lines
 
 
-def paired_table(folder: Path, bars: Optional[Dict[str, float]] = None) -> List[str]:
+def paired_table(
+    folder: Path, bars: Optional[Dict[str, float]] = None, metrics: Sequence[str] = ("prec@3", "H@3")
+) -> List[str]:
     sets, int8, _ = discover(folder)
     bars = bars or {}
-    metrics = ["prec@3", "H@3"]
+    metrics = list(metrics)
     head = (
         "| set | INT8 model, placement | "
         + " | ".join(
@@ -244,9 +246,10 @@ def kept_table(folder: Path) -> List[str]:
     return lines if len(lines) > 2 else []
 
 
-def tables(folder, bars: Optional[Dict[str, float]] = None) -> str:
+def tables(folder, bars: Optional[Dict[str, float]] = None, metrics: Sequence[str] = ("prec@3", "H@3")) -> str:
+    """The markdown tables of the folder; ``metrics`` (evaluation/paired.py's names) are the paired table's."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"{folder} is not a folder of results (evaluation/held_out.sh writes one)")
-    parts = [means_table(folder), paired_table(folder, bars), float_table(folder), kept_table(folder)]
+    parts = [means_table(folder), paired_table(folder, bars, metrics), float_table(folder), kept_table(folder)]
     return "\n\n".join("\n".join(p) for p in parts if p) + "\n"

@@ -1,5 +1,6 @@
 """Homographies: reading HPatches-style H files, warping points, and match precision against ground truth."""
 
+import math
 from pathlib import Path
 from typing import Dict, Sequence
 
@@ -46,6 +47,19 @@ def corner_error(h_est: np.ndarray, h_gt: np.ndarray, height: int, width: int) -
     """Mean distance between the four image corners mapped by the estimate and by the truth."""
     corners = np.array([[0, 0], [width - 1, 0], [0, height - 1], [width - 1, height - 1]], np.float64)
     return float(np.mean(np.linalg.norm(warp_points(corners, h_est) - warp_points(corners, h_gt), axis=1)))
+
+
+def homography_auc(error, threshold: float) -> float:
+    """One pair's share of the area under the homography recall curve up to ``threshold`` px: max(0, 1 - e / t).
+
+    Its mean over pairs is the area under H@s for s from 0 to t, divided by t (so AUC@3 is the mean of H@s over
+    s <= 3 px): the homography AUC that SuperGlue and LightGlue report. They integrate the recall curve by
+    trapezoids over the sorted errors, which adds up to half a step (0.5 / pairs); this is its exact area. A pair
+    with no estimate (error None, NaN or inf) scores 0, as it fails H@s at every s. Unlike H@t it moves with the
+    error of every pair under t, not only of those that cross t."""
+    if error is None or not math.isfinite(float(error)):
+        return 0.0
+    return max(0.0, 1.0 - float(error) / threshold)
 
 
 def estimate_homography(kp1: np.ndarray, kp2: np.ndarray, pairs: np.ndarray, reproj: float = 3.0):

@@ -13,16 +13,20 @@ other way round for the localisation error). Against a bar b: "within" when the 
 below b, "outside" when the whole interval is above b, "undecided" otherwise. The one-sided 95 % bound of the loss
 is its 95th percentile over the resamples: the loss is below it with 95 % confidence.
 
+AUC@3 and AUC@10 are derived from each pair's corner error (``homography.homography_auc``): continuous forms of
+H@t that move with every pair's error under t, so small changes resolve where a pass/fail count cannot.
+
 Rows are those of ``eval hpatches`` and ``fidelity`` (``{"pair": "SEQ/1-k", config: {metric: value}}``).
 """
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..core.errors import ConfigError
+from .homography import homography_auc
 
 RESAMPLES = 2000
 # name -> (per-pair value, per-pair weight or None for 1, higher is better)
@@ -36,6 +40,13 @@ METRICS: Dict[str, Tuple[str, Optional[str], bool]] = {
     "prec@3": ("precision@3px", None, True),
     "pooled-prec@3": ("precision@3px", "matches", True),
     "matches": ("matches", None, True),
+    "AUC@3": ("corner_error", None, True),
+    "AUC@10": ("corner_error", None, True),
+}
+# metrics whose per-pair value is derived from the row's entry instead of read from it
+DERIVED: Dict[str, Callable[[dict], float]] = {
+    "AUC@3": lambda entry: homography_auc(entry.get("corner_error"), 3.0),
+    "AUC@10": lambda entry: homography_auc(entry.get("corner_error"), 10.0),
 }
 
 
@@ -86,13 +97,21 @@ def parse_bar(text: Optional[str]) -> Dict[str, float]:
     return bars
 
 
+def check_metrics(names: Sequence[str]) -> List[str]:
+    """``names`` as a list, or a ConfigError naming the unknown ones and the known ones."""
+    unknown = [m for m in names if m not in METRICS]
+    if unknown:
+        raise ConfigError(f"--metrics: unknown {', '.join(unknown)}; the metrics are {', '.join(METRICS)}")
+    return list(names)
+
+
 def _totals(rows: Sequence[dict], config: str, metric: str, groups: Dict[str, int]) -> Tuple[np.ndarray, np.ndarray]:
     """Per-sequence sums of the metric's value x weight and of the weight (pairs without a value count 0)."""
     key, weight_key, _ = METRICS[metric]
     num, den = np.zeros(len(groups)), np.zeros(len(groups))
     for row in rows:
         entry = row[config]
-        value = entry.get(key)
+        value = DERIVED[metric](entry) if metric in DERIVED else entry.get(key)
         if value is None or not math.isfinite(float(value)):
             continue
         weight = 1.0 if weight_key is None else float(entry[weight_key])

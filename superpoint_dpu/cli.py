@@ -384,14 +384,11 @@ def _eval_size(text: str):
 
 def cmd_eval_compare(args) -> int:
     from .core.io import write_json_atomic
-    from .evaluation.paired import METRICS, compare, format_differences, paired_rows, parse_bar
+    from .evaluation.paired import check_metrics, compare, format_differences, paired_rows, parse_bar
 
     bars = parse_bar(args.bar)
+    metrics = check_metrics(args.metrics or list(dict.fromkeys(["prec@3", "H@3", "matches", *bars])))
     rows, a, b = paired_rows(args.reports, args.a, args.b)
-    metrics = args.metrics or list(dict.fromkeys(["prec@3", "H@3", "matches", *bars]))
-    unknown = [m for m in metrics if m not in METRICS]
-    if unknown:
-        raise SuperPointDpuError(f"--metrics: unknown {', '.join(unknown)}; the metrics are {', '.join(METRICS)}")
     diffs = compare(rows, a, b, metrics, bars, seed=args.seed)
     print("\n".join(format_differences(diffs)))
     if args.json:
@@ -433,9 +430,11 @@ def cmd_eval_accumulators(args) -> int:
 
 def cmd_eval_tables(args) -> int:
     from .evaluation.held_out import tables
-    from .evaluation.paired import parse_bar
+    from .evaluation.paired import check_metrics, parse_bar
 
-    print(tables(args.folder, parse_bar(args.bar)), end="")
+    bars = parse_bar(args.bar)
+    metrics = check_metrics(list(dict.fromkeys([*(args.metrics or ["prec@3", "H@3"]), *bars])))
+    print(tables(args.folder, bars, metrics), end="")
     return 0
 
 
@@ -1139,6 +1138,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("folder", type=input_folder, help="the folder of <set>_<name>.json reports")
     e.add_argument("--bar", help="largest losses allowed against FP32, e.g. prec@3=0.02,H@3=0.03 (a verdict column)")
+    e.add_argument(
+        "--metrics",
+        nargs="+",
+        help="metrics of the paired table (default prec@3 H@3, and those of --bar), e.g. prec@3 H@3 AUC@3",
+    )
     e.set_defaults(func=cmd_eval_tables)
 
     e = ev.add_parser(

@@ -86,3 +86,20 @@ def test_the_kept_table_tells_indoor_x_from_indoor(tmp_path):
     assert len(lines) == 2
     assert lines[0].startswith("| indoor (41) | the shipped QAT model") and "0.894" in lines[0]
     assert lines[1].startswith("| indoor_x (41) | the shipped QAT model") and "0.848" in lines[1]
+
+
+def test_tables_take_other_metrics_such_as_the_homography_auc(tmp_path, capsys):
+    fp32 = [{**_entry(1.0, 0.8, 100), "corner_error": 1.5}] * 8  # AUC@3 0.5
+    int8 = [{**_entry(1.0, 0.8, 100), "corner_error": 2.4}] * 8  # AUC@3 0.2: the same H@3, a worse estimate
+    _report(tmp_path / "real_fp32.json", {"torch ps": fp32})
+    _report(tmp_path / "real_ptq.json", {"int8 ps": int8})
+    text = tables(tmp_path, {"AUC@3": 0.1}, ["H@3", "AUC@3"])
+    assert "AUC@3 difference [95 %] | loss bound | verdict (0.1)" in text
+    assert (
+        "| real | PTQ default, `ps` | +0.000 [+0.000, +0.000] | 0.000 | -0.300 [-0.300, -0.300] | 0.300 | outside"
+        in text
+    )
+    assert main(["eval", "tables", str(tmp_path), "--metrics", "AUC@10"]) == 0
+    assert "AUC@10 difference" in capsys.readouterr().out
+    assert main(["eval", "tables", str(tmp_path), "--metrics", "AUC@4"]) == 2
+    assert "unknown AUC@4" in capsys.readouterr().err

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from superpoint_dpu.core.errors import ConfigError
-from superpoint_dpu.evaluation.paired import compare, mean_interval, parse_bar, verdict
+from superpoint_dpu.evaluation.homography import homography_auc
+from superpoint_dpu.evaluation.paired import check_metrics, compare, mean_interval, parse_bar, verdict
 
 
 def _rows(values_a, values_b, per_sequence=1, key="precision@3px"):
@@ -162,3 +163,35 @@ def test_mean_interval_brackets_the_mean_and_narrows_with_more_images():
     assert np.subtract(*mean_interval(many)[::-1]) < np.subtract(*mean_interval(few)[::-1]) / 3
     assert mean_interval([0.8, 0.8, 0.8]) == pytest.approx((0.8, 0.8))
     assert all(np.isnan(mean_interval([0.5])))
+
+
+def test_the_homography_auc_is_the_area_under_the_recall_curve():
+    rng = np.random.default_rng(3)
+    errors = list(rng.exponential(2.5, 300)) + [None, float("inf"), float("nan")]
+    finite = np.array([e if e is not None and np.isfinite(e) else np.inf for e in errors])
+    for t in (3.0, 10.0):
+        s = np.linspace(0.0, t, 200001)
+        recall = (finite[None, :] <= s[:, None]).mean(axis=1)  # H@s on a fine grid
+        area = np.mean([homography_auc(e, t) for e in errors])
+        assert area == pytest.approx(recall.mean(), abs=1e-4)  # the mean of H@s over s in [0, t]
+    assert homography_auc(None, 3.0) == 0.0 and homography_auc(0.0, 3.0) == 1.0 and homography_auc(4.0, 3.0) == 0.0
+
+
+def test_the_auc_is_derived_from_each_pairs_corner_error():
+    # b halves every error of a: H@3 sees only the pairs that cross 3 px, the AUC sees all of them
+    errors = [0.5, 1.0, 2.0, 4.0, 5.0, None]
+    rows = [
+        {"pair": f"s{i}/1-2", "a": {"corner_error": e, "homography@3px": float(e is not None and e <= 3)}}
+        for i, e in enumerate(errors)
+    ]
+    for i, e in enumerate(errors):
+        half = None if e is None else e / 2
+        rows[i]["b"] = {"corner_error": half, "homography@3px": float(half is not None and half <= 3)}
+    auc, auc10, h3 = compare(rows, "a", "b", ["AUC@3", "AUC@10", "H@3"])
+    expected = lambda es, t: np.mean([max(0.0, 1 - e / t) if e is not None else 0.0 for e in es])  # noqa: E731
+    assert auc.value_a == pytest.approx(expected(errors, 3)) and auc.pairs == 6
+    assert auc.value_b == pytest.approx(expected([None if e is None else e / 2 for e in errors], 3))
+    assert auc10.difference == pytest.approx(sum(e / 20 for e in errors if e is not None) / 6)
+    assert h3.difference == pytest.approx(2 / 6)  # 4 and 5 px cross the threshold
+    with pytest.raises(ConfigError, match="unknown AUC@4.*AUC@3"):
+        check_metrics(["AUC@4"])
