@@ -4,7 +4,9 @@
 * keypoints: fraction of INT8 keypoints within 1 / 3 px of an FP32 keypoint, and the reverse;
 * descriptors: cosine between FP32 and INT8 descriptors sampled at the FP32 keypoints;
 * homography pairs: matches, matching precision @1/@3 px and homography correctness @3 px
-  (corner error, EVALUATION.md) for FP32 and INT8 with each softmax placement;
+  (corner error, EVALUATION.md) for FP32 and INT8 with each softmax placement, and for the two heads swapped
+  (``SWAPPED``): INT8's `ps` points with FP32's descriptors there, and FP32's points with INT8's descriptors there.
+  Against FP32 each says what one head's quantisation costs the matching and the pose, the other head in float;
 * a per-tensor sensitivity table (quantise one tensor at a time, the rest in float);
 * each INT8 placement against FP32 on the same pairs: the difference of prec@3, H@3 and the matches with
   its 95 % interval from a paired bootstrap over sequences, and with ``bars`` a verdict (evaluation/paired.py).
@@ -29,7 +31,7 @@ from ..quantize.sensitivity import sqnr_db
 from ..runtime.backends import OnnxBackend
 from ..runtime.descriptors import sample_descriptors
 from ..runtime.emulation import EmulationBackend
-from ..runtime.pipeline import SuperPoint
+from ..runtime.pipeline import BackendRun, Features, SuperPoint
 from ..runtime.preprocess import float_input, preprocess, quantize_input
 from .detector_metrics import matching_metrics
 from .hpatches import grey_level_noise
@@ -212,6 +214,28 @@ NOISE_METRICS = ("precision@3px", "homography@3px")
 PAIRED_METRICS = ("prec@3", "H@3", "matches")
 
 
+# the heads swapped: configuration -> (whose keypoints, whose descriptor map is sampled at them)
+SWAPPED = {"int8 points": ("int8", "fp32"), "int8 descriptors": ("fp32", "int8")}
+
+
+def _swapped(points: Features, run: BackendRun) -> Features:
+    """``points``' keypoints with descriptors sampled at them from another backend's ``run`` of the same image."""
+    if run.outputs is None:
+        return points
+    xy = points.keypoints - np.array(run.pre.offset, np.float32)
+    return replace(points, descriptors=sample_descriptors(run.outputs["desc"][0], xy))
+
+
+def _features(sp32: SuperPoint, sp8: SuperPoint, image: np.ndarray) -> Dict[str, Features]:
+    """One image's features for every pair configuration: fp32, int8 PLACEMENT, and the SWAPPED ones."""
+    runs = {"fp32": sp32.run_backend(image), "int8": sp8.run_backend(image)}
+    out = {"fp32": sp32.report(runs["fp32"])}
+    out.update({f"int8 {p}": f for p, f in sp8.finish(runs["int8"], PLACEMENTS).items()})
+    for config, (points, descriptors) in SWAPPED.items():
+        out[config] = _swapped(out["fp32" if points == "fp32" else "int8 ps"], runs[descriptors])
+    return out
+
+
 def pair_metrics(
     sp32: SuperPoint,
     sp8: SuperPoint,
@@ -219,19 +243,16 @@ def pair_metrics(
     progress: bool = True,
     perturb: Optional[Callable[[np.ndarray], np.ndarray]] = None,
 ):
-    """(per-pair rows, means per configuration) for FP32 and INT8 x each placement; ``perturb``
-    is applied to every image first (FP32 and INT8 see the same perturbed image)."""
+    """(per-pair rows, means per configuration) for FP32, INT8 x each placement and the SWAPPED heads;
+    ``perturb`` is applied to every image first (FP32 and INT8 see the same perturbed image)."""
     rows = []
     for pair in tqdm(pairs, desc="pairs", unit="pair", disable=not progress):
         if perturb is not None:
             pair = replace(pair, image1=perturb(pair.image1), image2=perturb(pair.image2))
         height, width = pair.image1.shape[:2]
-        a32, b32 = sp32.detect(pair.image1), sp32.detect(pair.image2)
-        a8 = sp8.detect_placements(pair.image1, PLACEMENTS)
-        b8 = sp8.detect_placements(pair.image2, PLACEMENTS)
-        row = {"pair": pair.name, "fp32": _pair_row(a32, b32, pair.h, height, width)}
-        for p in PLACEMENTS:
-            row[f"int8 {p}"] = _pair_row(a8[p], b8[p], pair.h, height, width)
+        first, second = _features(sp32, sp8, pair.image1), _features(sp32, sp8, pair.image2)
+        row = {"pair": pair.name}
+        row.update({c: _pair_row(first[c], second[c], pair.h, height, width) for c in first})
         rows.append(row)
     configs = [k for k in rows[0] if k != "pair"]
     means = {

@@ -193,9 +193,13 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
         progress=False,
         bars={"prec@3": 0.02, "H@3": 0.03},
     )
-    assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 ps-int8"}
+    assert set(report.pairs) == {"fp32", "int8 ps", "int8 ps-sparse", "int8 ps-int8", "int8 points", "int8 descriptors"}
     paired = {(d["b"], d["metric"]): d for d in report.paired}
-    assert len(paired) == 9 and paired["int8 ps", "prec@3"]["sequences"] == 1
+    assert len(paired) == 15 and paired["int8 ps", "prec@3"]["sequences"] == 1
+    # the swapped heads: each takes its keypoints from one model and its descriptors from the other
+    row = report.pair_rows[0]
+    assert row["int8 points"]["keypoints"] == row["int8 ps"]["keypoints"] != row["fp32"]["keypoints"]
+    assert row["int8 descriptors"]["keypoints"] == row["fp32"]["keypoints"]
     assert paired["int8 ps", "H@3"]["verdict"] in ("within", "outside", "undecided")
     assert paired["int8 ps", "matches"]["bar"] is None
     assert report.pairs["int8 ps"] == report.pairs["int8 ps-sparse"]
@@ -206,6 +210,33 @@ def test_fidelity_report_on_the_shipped_pair(int8_model):
     assert report.sensitivity and {"tensor", "sqnr_semi_db", "desc_cosine"} <= set(report.sensitivity[0])
     text = format_report(report)
     assert "int8 ps-int8" in text and "most harmful" in text and "int8 ps vs fp32: prec@3" in text
+
+
+def test_the_swapped_heads_sample_the_other_models_descriptors_at_these_points(int8_model):
+    import cv2
+
+    from superpoint_dpu.evaluation.fidelity import _features
+    from superpoint_dpu.runtime.backends import OnnxBackend
+    from superpoint_dpu.runtime.descriptors import sample_descriptors
+    from superpoint_dpu.runtime.emulation import EmulationBackend
+    from superpoint_dpu.runtime.pipeline import SuperPoint
+
+    image = cv2.resize(cv2.imread(str(BOAT / "1.png"), cv2.IMREAD_GRAYSCALE), (W + 5, H + 3))  # cropped to H x W
+    sp32, sp8 = SuperPoint(OnnxBackend(int8_model.fp32_model)), SuperPoint(EmulationBackend(int8_model.model))
+    same = _features(sp8, sp8, image)  # one model as both: swapping changes nothing
+    assert len(same["fp32"]) > 10
+    for config in ("int8 points", "int8 descriptors"):
+        assert np.array_equal(same[config].keypoints, same["fp32"].keypoints)
+        assert np.allclose(same[config].descriptors, same["fp32"].descriptors, atol=1e-5)
+    f = _features(sp32, sp8, image)
+    run8, run32 = sp8.run_backend(image), sp32.run_backend(image)
+    offset = np.array(run8.pre.offset, np.float32)
+    assert np.any(offset > 0)
+    expected = sample_descriptors(run8.outputs["desc"][0], f["fp32"].keypoints - offset)
+    assert np.array_equal(f["int8 descriptors"].descriptors, expected)
+    assert np.array_equal(f["int8 points"].keypoints, f["int8 ps"].keypoints)
+    expected = sample_descriptors(run32.outputs["desc"][0], f["int8 ps"].keypoints - offset)
+    assert np.array_equal(f["int8 points"].descriptors, expected)
 
 
 def test_fidelity_noise_repeats_perturb_by_one_grey_level(int8_model):
