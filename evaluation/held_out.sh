@@ -269,7 +269,8 @@ $B eval tables "$X/noise" --bar prec@3=0.02,H@3=0.03 | tee "$X/noise/tables.md"
 # --match-count (qat350c), against the shipped model; then on section 11's held-out sets and section 8's outdoor
 # viewpoint and real pairs. Then qat350c's recipe at --seed 1 and 2 (qats1c, qats2c), and seed 1 exported without
 # --match-count (qats1, information only), and the nearest-count rule on seeds 0 and 2 (qat350n, qats2), on the
-# validation only: no held-out set scored them (docs/HELD_OUT.md, "A second seed", "A nearest-count rule").
+# validation only: no held-out set scored them (docs/HELD_OUT.md, "A second seed", "A nearest-count rule"); and at
+# --seed 3 (qats3c, validation only: the spread, docs/HELD_OUT.md "A continuous pose measure").
 # docs/HELD_OUT.md has the rule, written before each candidate's first result.
 if [ -n "${VAL_INDOOR:-}" ]; then
   # FOLDER SET PAIRS: optical's FP32 in onnxruntime; FOLDER SET PAIRS NAME: the candidate NAME, both placements
@@ -291,7 +292,7 @@ if [ -n "${VAL_INDOOR:-}" ]; then
   [ -f "$P/qat350c/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
       "$S/images" --out "$P/qat350c" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
       --match-count
-  for seed in 1 2; do
+  for seed in 1 2 3; do
     # shellcheck disable=SC2086
     [ -f "$P/qats${seed}c/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude \
         "$S/homography" "$S/images" --out "$P/qats${seed}c" --weights optical --bits 8 --objective fidelity \
@@ -305,7 +306,7 @@ if [ -n "${VAL_INDOOR:-}" ]; then
       --seed 1
   declare -A CAND=([qatcos]="$FORMER" [qat350]="$P/qat350/export/superpoint_qat_int8_480x640.onnx"
                    [qat350c]="$P/qat350c/export/superpoint_qat_int8_480x640.onnx")
-  for name in qats1c qats2c qats1; do CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"; done
+  for name in qats1c qats2c qats3c qats1; do CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"; done
   # the nearest-count rule (docs/HELD_OUT.md, "A nearest-count rule over the three seeds"; validation only): one code
   # fewer than --match-count took, removed from the exported file (byte for byte the export with that many codes)
   for pair in qat350n:qat350c qats2:qats2c; do
@@ -360,4 +361,22 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[${pair#*:}]}" "${
     fi
   done
   $B eval tables "$Y" --bar prec@3=0.02,H@3=0.03 | tee "$Y/tables.md"
+
+  # 13. the homography AUC beside H@3 (docs/HELD_OUT.md, "A continuous pose measure"; from the reports above, nothing
+  # rerun), and which head costs the pose: fidelity --pairs scores FP32, the shipped model, and the two heads swapped
+  # (INT8's points with FP32's descriptors, FP32's points with INT8's descriptors) on the same pairs, on the
+  # validation and on images/indoor ("Which head costs the indoor pose"; about 3 h for images/indoor on 2 cores)
+  for folder in "$V" "$X" "$Y"; do
+    $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_auc.md"
+  done
+  H="$O/heads"
+  mkdir -p "$H"
+  declare -A HPAIRS=([val_indoor]="$V/pairs/val_indoor" [indoor_v]="$X/pairs/indoor_v")
+  for set in val_indoor indoor_v; do
+    [ -f "$H/${set}_qat350c.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qat350c]}" \
+        --pairs "${HPAIRS[$set]}" --sensitivity-images 0 --json "$H/${set}_qat350c.json"
+    for b in "int8 ps" "int8 points" "int8 descriptors"; do
+      $B eval compare "$H/${set}_qat350c.json" --a fp32 --b "$b" --metrics prec@3 H@3 AUC@3 AUC@10 matches
+    done | tee "$H/${set}_heads.txt"
+  done
 fi
