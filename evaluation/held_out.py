@@ -50,6 +50,7 @@ LABELS = {
     "qat350c": "the same, detector bias +2 codes (point count matched on the training images)",
     "qats1c": "the qat350c recipe (350 steps, --match-count) at --seed 1",
     "qats2c": "the qat350c recipe (350 steps, --match-count) at --seed 2",
+    "qats3c": "the qat350c recipe (350 steps, --match-count) at --seed 3",
     "qats1": "the --seed 1 run exported without --match-count (no bias codes)",
     "qat350n": "qat350c with one bias code fewer (the nearest-count rule: 1 code)",
     "qats2": "qats2c with one bias code fewer (the nearest-count rule: no codes)",
