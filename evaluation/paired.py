@@ -21,7 +21,7 @@ Rows are those of ``eval hpatches`` and ``fidelity`` (``{"pair": "SEQ/1-k", conf
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -29,24 +29,37 @@ from ..core.errors import ConfigError
 from .homography import homography_auc
 
 RESAMPLES = 2000
-# name -> (per-pair value, per-pair weight or None for 1, higher is better)
-METRICS: Dict[str, Tuple[str, Optional[str], bool]] = {
-    "rep": ("repeatability", None, True),
-    "loc": ("localisation_error", None, False),
-    "H@1": ("homography@1px", None, True),
-    "H@3": ("homography@3px", None, True),
-    "H@5": ("homography@5px", None, True),
-    "prec@1": ("precision@1px", None, True),
-    "prec@3": ("precision@3px", None, True),
-    "pooled-prec@3": ("precision@3px", "matches", True),
-    "matches": ("matches", None, True),
-    "AUC@3": ("corner_error", None, True),
-    "AUC@10": ("corner_error", None, True),
-}
-# metrics whose per-pair value is derived from the row's entry instead of read from it
-DERIVED: Dict[str, Callable[[dict], float]] = {
-    "AUC@3": lambda entry: homography_auc(entry.get("corner_error"), 3.0),
-    "AUC@10": lambda entry: homography_auc(entry.get("corner_error"), 10.0),
+
+
+class Metric(NamedTuple):
+    """How a metric reads one pair's entry: its value (None when the pair has none), the key of its weight (None for
+    1), and whether higher is better."""
+
+    value: Callable[[dict], Optional[float]]
+    weight: Optional[str]
+    higher: bool
+
+
+def _read(key: str) -> Callable[[dict], Optional[float]]:
+    return lambda entry: entry.get(key)
+
+
+def _auc(threshold: float) -> Callable[[dict], float]:
+    return lambda entry: homography_auc(entry.get("corner_error"), threshold)
+
+
+METRICS: Dict[str, Metric] = {
+    "rep": Metric(_read("repeatability"), None, True),
+    "loc": Metric(_read("localisation_error"), None, False),
+    "H@1": Metric(_read("homography@1px"), None, True),
+    "H@3": Metric(_read("homography@3px"), None, True),
+    "H@5": Metric(_read("homography@5px"), None, True),
+    "prec@1": Metric(_read("precision@1px"), None, True),
+    "prec@3": Metric(_read("precision@3px"), None, True),
+    "pooled-prec@3": Metric(_read("precision@3px"), "matches", True),
+    "matches": Metric(_read("matches"), None, True),
+    "AUC@3": Metric(_auc(3.0), None, True),
+    "AUC@10": Metric(_auc(10.0), None, True),
 }
 
 
@@ -107,14 +120,14 @@ def check_metrics(names: Sequence[str]) -> List[str]:
 
 def _totals(rows: Sequence[dict], config: str, metric: str, groups: Dict[str, int]) -> Tuple[np.ndarray, np.ndarray]:
     """Per-sequence sums of the metric's value x weight and of the weight (pairs without a value count 0)."""
-    key, weight_key, _ = METRICS[metric]
+    measure = METRICS[metric]
     num, den = np.zeros(len(groups)), np.zeros(len(groups))
     for row in rows:
         entry = row[config]
-        value = DERIVED[metric](entry) if metric in DERIVED else entry.get(key)
+        value = measure.value(entry)
         if value is None or not math.isfinite(float(value)):
             continue
-        weight = 1.0 if weight_key is None else float(entry[weight_key])
+        weight = 1.0 if measure.weight is None else float(entry[measure.weight])
         g = groups[sequence_of(row["pair"])]
         num[g] += float(value) * weight
         den[g] += weight
@@ -170,7 +183,7 @@ def compare(
     for metric in metrics:
         if metric not in METRICS:
             raise ConfigError(f"unknown metric {metric!r}; the metrics are {', '.join(METRICS)}")
-        higher = METRICS[metric][2]
+        higher = METRICS[metric].higher
         num_a, den_a = _totals(rows, a, metric, groups)
         num_b, den_b = _totals(rows, b, metric, groups)
         with np.errstate(invalid="ignore", divide="ignore"):
