@@ -53,6 +53,7 @@ class FidelityReport:
     pair_rows: List[Dict] = field(default_factory=list)
     cells_evaluated: float = float("nan")
     sensitivity: List[Dict] = field(default_factory=list)
+    constants_moved: List[str] = field(default_factory=list)  # the sensitivity rows' weights off FP32's grid values
     noise: Dict[str, Dict[str, List[float]]] = field(default_factory=dict)  # config -> metric -> per repeat
     paired: List[Dict] = field(default_factory=list)  # each INT8 placement against FP32, evaluation/paired.py
     stages: Dict = field(default_factory=dict)  # where the keypoints go, evaluation/stages.py
@@ -192,11 +193,13 @@ def fidelity(
         import onnx
 
         from ..quantize.ptq import check_dpu_quantization
-        from ..quantize.sensitivity import sensitivity_table
+        from ..quantize.sensitivity import constants_moved, int8_constants, sensitivity_table
 
-        quantized = check_dpu_quantization(onnx.load(str(int8_model)))
-        rows = sensitivity_table(fp32_model, quantized, np.stack(pre_images[:sensitivity_images]), progress)
+        int8_proto = onnx.load(str(int8_model))
+        quantized, constants = check_dpu_quantization(int8_proto), int8_constants(int8_proto)
+        rows = sensitivity_table(fp32_model, quantized, np.stack(pre_images[:sensitivity_images]), progress, constants)
         report.sensitivity = [r.to_dict() for r in rows]
+        report.constants_moved = constants_moved(onnx.load(str(fp32_model)), constants, quantized)
     if stages:
         import onnx
 
@@ -314,9 +317,11 @@ def format_report(report: FidelityReport) -> str:
         stages = dict(report.stages, rows=[StageRow(**r) for r in report.stages["rows"]])
         lines.append(format_stages(StageReport(**stages)))
     if report.sensitivity:
-        from ..quantize.sensitivity import Sensitivity, format_table
+        from ..quantize.sensitivity import Sensitivity, constants_note, format_table
 
         lines.append("most harmful single tensors (the rest in float):")
+        if report.constants_moved:
+            lines.append(constants_note(report.constants_moved))
         lines.append(format_table([Sensitivity(**r) for r in report.sensitivity], limit=10))
     return "\n".join(lines)
 

@@ -4,9 +4,12 @@ Stages, each applied alone to the FP32 model (the rest stays float), then togeth
 
 * ``input``: the image on the INT8 model's input grid (fix point 7: 128 levels for [0, 1]);
 * ``semi output``: the FP32 logits on the INT8 model's semi grid;
-* ``weights and biases``: every conv weight and bias (and per-channel affine) on its int8 grid;
+* ``weights and biases``: every conv weight and bias (and per-channel affine) at the INT8 model's own value:
+  FP32's rounded to the grid for plain PTQ, the trained values for QAT (``constants_moved`` lists the ones
+  more than a grid step from FP32's);
 * ``activations``: every inner activation on its grid (half up, as the DPU rounds);
-* ``weights + activations``: both, the input and the semi output still float;
+* ``weights + activations``: both, the input and the semi output still float (for QAT: the INT8 model but for
+  those two);
 * ``INT8 model``: the model itself, run by the emulation.
 
 Each row gives the FP32 keypoints with a keypoint of the stage within 1 px ("kept"), the mean and the
@@ -26,7 +29,7 @@ from tqdm import tqdm
 
 from ..core.contract import CELL, PostprocessConfig
 from ..core.fixed_point import fix2float, float2fix
-from ..quantize.sensitivity import heads_session, with_quantized
+from ..quantize.sensitivity import constants_moved, constants_note, heads_session, int8_constants, with_quantized
 from ..runtime.emulation import EmulationBackend
 from ..runtime.nms import nms
 from ..runtime.postprocess import postprocess
@@ -52,6 +55,7 @@ class StageReport:
     lost: Dict[str, int]  # fp32_points, lost, below_threshold, suppressed_by_nms, cut_by_top_k_or_border
     by_score: List[Dict[str, float]]  # per FP32 score bin: low, high, points, lost
     per_tensor: List[Dict] = field(default_factory=list)  # tensor, kind, fix_point, keypoints_kept
+    constants_moved: List[str] = field(default_factory=list)  # weights / biases > 1 grid step from FP32's
 
     def to_dict(self) -> Dict:
         return asdict(self)
@@ -130,14 +134,16 @@ def stage_report(
     import onnx
 
     fp32 = onnx.load(str(fp32_path))
+    constants = int8_constants(onnx.load(str(int8_path)))
     int8 = EmulationBackend(int8_path)
     fp_in, fp_semi = int8.input.fix_point, int8.outputs["semi"].fix_point
     inputs = {i.name for i in fp32.graph.input}
     inner = [t for t in tensors if t.name not in inputs]  # the input is a stage of its own
+    constant = [t for t in inner if t.kind != "activation"]
     variants = {
-        "weights and biases": heads_session(with_quantized(fp32, [t for t in inner if t.kind != "activation"])),
+        "weights and biases": heads_session(with_quantized(fp32, constant, constants)),
         "activations": heads_session(with_quantized(fp32, [t for t in inner if t.kind == "activation"])),
-        "weights + activations": heads_session(with_quantized(fp32, inner)),
+        "weights + activations": heads_session(with_quantized(fp32, inner, constants)),
     }
     reference = heads_session(fp32)
     kept: Dict[str, List[float]] = {}
@@ -193,22 +199,30 @@ def stage_report(
     for low, high in zip(SCORE_BINS[:-1], SCORE_BINS[1:]):
         inside = (score >= low) & (score < high) if high < 1.0 else score >= low
         by_score.append({"low": low, "high": high, "points": int(inside.sum()), "lost": int((inside & lost).sum())})
-    report = StageReport(len(images), rows, summary, by_score)
+    report = StageReport(
+        len(images), rows, summary, by_score, constants_moved=constants_moved(fp32, constants, constant)
+    )
     if per_tensor_images:
-        report.per_tensor = per_tensor_table(fp32, tensors, images[:per_tensor_images], config, progress)
+        report.per_tensor = per_tensor_table(fp32, tensors, images[:per_tensor_images], config, progress, constants)
     return report
 
 
 def per_tensor_table(
-    fp32, tensors, images: Sequence[np.ndarray], config: PostprocessConfig, progress: bool = True
+    fp32,
+    tensors,
+    images: Sequence[np.ndarray],
+    config: PostprocessConfig,
+    progress: bool = True,
+    constants=None,
 ) -> List[Dict]:
-    """Keypoints kept with one tensor alone on its grid; sorted from the most harmful."""
+    """Keypoints kept with one tensor alone on its grid (a weight or bias at its ``constants`` value); sorted from
+    the most harmful."""
     reference = heads_session(fp32)
     points32 = [_keypoints(reference(image), config) for image in images]
     rows = []
     unique = list({t.name: t for t in tensors}.values())
     for tensor in tqdm(unique, desc="per-tensor keypoints", unit="tensor", disable=not progress):
-        model = with_quantized(fp32, [tensor])
+        model = with_quantized(fp32, [tensor], constants)
         if model is fp32:
             continue
         run = heads_session(model)
@@ -248,6 +262,8 @@ def format_stages(report: StageReport, limit: int = 10) -> str:
             for b in report.by_score
         )
     )
+    if report.constants_moved:
+        lines.append(constants_note(report.constants_moved))
     if report.per_tensor:
         lines.append("tensors that lose the most keypoints alone:")
         lines += [

@@ -1,20 +1,25 @@
 """Per-tensor quantisation sensitivity: quantise one tensor at a time, the rest in float.
 
 For every tensor of the INT8 model (activation, weight, bias) a copy of the FP32 model gets just
-that tensor on its int8 grid (fix point from the INT8 model; activations round half up as on the
-DPU, weights and bias half away from zero), and the outputs are compared with
-FP32: SQNR of semi and desc, and the median cosine of the normalised coarse descriptors. The
-weak layers are the ones whose single quantisation already drops the outputs.
+that tensor on its int8 grid, and the outputs are compared with FP32: SQNR of semi and desc, and the
+median cosine of the normalised coarse descriptors. The weak layers are the ones whose single
+quantisation already drops the outputs.
+
+An activation gets the INT8 model's fix point, rounded half up as on the DPU. A weight or bias gets
+the INT8 model's own value (``int8_constants``): for plain PTQ that is FP32's value rounded to the
+grid, but a QAT model was trained, and AdaRound or bias correction moved codes, so rounding FP32's
+values to that model's fix points would score a network nobody deployed (a QAT model's learnt fix
+point clips FP32 values it no longer has). Without those values, FP32's are rounded half away from zero.
 """
 
 from dataclasses import asdict, dataclass
-from typing import Dict, Iterable, List, Sequence
+from typing import Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
 from ..core.fixed_point import fix2float, float2fix
-from .ptq import QuantizedTensor
+from .ptq import _QUANTIZED, QuantizationError, QuantizedTensor, graph_index
 
 
 @dataclass
@@ -47,8 +52,60 @@ def coarse_cosine(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
     return float(np.median(num / np.maximum(den, 1e-30)))
 
 
-def _with_one_quantized(model, tensor: QuantizedTensor):
-    """A copy of the FP32 ONNX ``model`` with ``tensor`` alone put on its int8 grid (None if absent)."""
+def int8_constants(int8_model) -> Dict[str, np.ndarray]:
+    """The dequantised weights and biases of a QDQ ``int8_model``, keyed by their float names (as in the FP32 model).
+
+    A constant is stored as int8 data (amd-quark's ``<name>_quantized``, the QAT export) or as float data behind a
+    QuantizeLinear (rounded here as onnxruntime does, half to even).
+    """
+    values, producers, _ = graph_index(int8_model)
+    out = {}
+    for node in int8_model.graph.node:
+        if node.op_type != "DequantizeLinear":
+            continue
+        scale = float(np.asarray(values[node.input[1]]).reshape(()))
+        source, quant = node.input[0], producers.get(node.input[0])
+        if quant is not None and quant.op_type == "QuantizeLinear" and quant.input[0] in values:
+            source = quant.input[0]
+            codes = np.clip(np.rint(values[source] / scale), -128, 127)
+        elif source in values:
+            codes = values[source]
+        else:
+            continue
+        name = source[: -len(_QUANTIZED)] if source.endswith(_QUANTIZED) else source
+        out[name] = (codes.astype(np.float64) * scale).astype(np.float32)
+    return out
+
+
+def constants_moved(fp32_model, constants: Dict[str, np.ndarray], tensors: Sequence[QuantizedTensor]) -> List[str]:
+    """The weights and biases whose INT8 value is more than one grid step from FP32's rounded to the grid (and
+    clipped to it): the model was trained, or AdaRound / bias correction moved them, so their rows measure that
+    change together with the rounding."""
+    from onnx import numpy_helper
+
+    fp32 = {t.name: numpy_helper.to_array(t) for t in fp32_model.graph.initializer}
+    moved = []
+    for t in tensors:
+        if t.kind == "activation" or t.name not in fp32 or t.name not in constants:
+            continue
+        rounded = fix2float(float2fix(fp32[t.name], t.fix_point, 8, "STD_ROUND"), t.fix_point)
+        if np.abs(constants[t.name] - rounded).max(initial=0.0) > 1.5 * 2.0**-t.fix_point:
+            moved.append(t.name)
+    return moved
+
+
+def constants_note(moved: Sequence[str]) -> str:
+    """One line saying which rows of a table measure more than rounding."""
+    return (
+        f"{len(moved)} weights and biases of the INT8 model are more than one grid step from FP32's (a trained model, "
+        "AdaRound or bias correction): their rows use the INT8 model's own values, so they measure that change "
+        "together with the rounding"
+    )
+
+
+def _with_one_quantized(model, tensor: QuantizedTensor, constants: Optional[Dict[str, np.ndarray]] = None):
+    """A copy of the FP32 ONNX ``model`` with ``tensor`` alone put on its int8 grid (None if absent): a weight or
+    bias takes its value from ``constants`` (``int8_constants``) when given."""
     import onnx
     from onnx import helper, numpy_helper
 
@@ -60,8 +117,16 @@ def _with_one_quantized(model, tensor: QuantizedTensor):
         if init is None:
             return None
         values = numpy_helper.to_array(init)
-        mode = "STD_ROUND"
-        q = fix2float(float2fix(values, tensor.fix_point, 8, mode), tensor.fix_point).astype(values.dtype)
+        if constants is not None and tensor.name in constants:
+            q = constants[tensor.name]
+            if q.shape != values.shape:
+                raise QuantizationError(
+                    f"{tensor.name} has shape {q.shape} in the INT8 model and {values.shape} in the FP32 model: "
+                    "pass the FP32 model the INT8 model was made from"
+                )
+            q = q.astype(values.dtype)
+        else:
+            q = fix2float(float2fix(values, tensor.fix_point, 8, "STD_ROUND"), tensor.fix_point).astype(values.dtype)
         init.CopyFrom(numpy_helper.from_array(q, init.name))
         return m
     produced = {o for n in m.graph.node for o in n.output} | {i.name for i in m.graph.input}
@@ -89,10 +154,11 @@ def _with_one_quantized(model, tensor: QuantizedTensor):
     return m
 
 
-def with_quantized(model, tensors: Sequence[QuantizedTensor]):
-    """``model`` with each of ``tensors`` on its int8 grid (the ones it lacks skipped); ``model`` itself if none."""
+def with_quantized(model, tensors: Sequence[QuantizedTensor], constants: Optional[Dict[str, np.ndarray]] = None):
+    """``model`` with each of ``tensors`` on its int8 grid (the ones it lacks skipped); ``model`` itself if none.
+    ``constants``: the INT8 model's weights and biases (``int8_constants``)."""
     for tensor in tensors:
-        variant = _with_one_quantized(model, tensor)
+        variant = _with_one_quantized(model, tensor, constants)
         model = model if variant is None else variant
     return model
 
@@ -122,9 +188,14 @@ def _run(model_proto, images: np.ndarray):
 
 
 def sensitivity_table(
-    fp32_path, tensors: Sequence[QuantizedTensor], images: np.ndarray, progress: bool = True
+    fp32_path,
+    tensors: Sequence[QuantizedTensor],
+    images: np.ndarray,
+    progress: bool = True,
+    constants: Optional[Dict[str, np.ndarray]] = None,
 ) -> List[Sensitivity]:
-    """One row per quantised tensor, on ``images`` [N, H, W]; sorted from most to least harmful."""
+    """One row per quantised tensor, on ``images`` [N, H, W]; sorted from most to least harmful. ``constants``:
+    the INT8 model's weights and biases (``int8_constants``)."""
     import onnx
 
     model = onnx.load(str(fp32_path))
@@ -132,7 +203,7 @@ def sensitivity_table(
     rows = []
     unique = list({t.name: t for t in tensors}.values())
     for tensor in tqdm(unique, desc="per-tensor sensitivity", unit="tensor", disable=not progress):
-        variant = _with_one_quantized(model, tensor)
+        variant = _with_one_quantized(model, tensor, constants)
         if variant is None:
             continue
         outputs = _run(variant, images)

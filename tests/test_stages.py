@@ -182,3 +182,85 @@ def test_fidelity_cli_prints_and_writes_the_stage_table(int8_model, tmp_path, ca
     assert ps_int8["fp32_within_1px"] == pytest.approx(np.mean(nearest_distances(k32, k8) <= 1))
     assert ps_int8["int8_within_3px"] == pytest.approx(np.mean(nearest_distances(k8, k32) <= 3))
     assert "keypoints (ps-int8): INT8 within 1/3 px" in text
+
+
+def _with_codes_negated(int8_model, path, name="convs.conv1a.weight"):
+    """The PTQ model with one weight's int8 codes negated: far from FP32's rounding, as training could move it."""
+    from onnx import numpy_helper
+
+    model = onnx.load(int8_model.model)
+    init = next(t for t in model.graph.initializer if t.name == name + "_quantized")
+    codes = -numpy_helper.to_array(init).astype(np.int16)
+    init.CopyFrom(numpy_helper.from_array(np.clip(codes, -128, 127).astype(np.int8), init.name))
+    onnx.save(model, str(path))
+    return model
+
+
+def test_int8_constants_are_the_models_own_dequantised_values(int8_model, tmp_path):
+    from onnx import numpy_helper
+
+    from superpoint_dpu.quantize.sensitivity import constants_moved, int8_constants
+
+    model = onnx.load(int8_model.model)
+    tensors = check_dpu_quantization(model)
+    constants = int8_constants(model)
+    inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    for t in (t for t in tensors if t.kind != "activation"):
+        assert np.array_equal(constants[t.name], inits[t.name + "_quantized"].astype(np.float32) * 2.0**-t.fix_point)
+    fp32 = onnx.load(int8_model.fp32_model)
+    assert constants_moved(fp32, constants, tensors) == []  # plain PTQ: FP32's values on the grid
+    moved = _with_codes_negated(int8_model, tmp_path / "moved.onnx")
+    assert constants_moved(fp32, int8_constants(moved), tensors) == ["convs.conv1a.weight"]
+
+
+def test_int8_constants_round_float_weights_behind_a_quantizer_half_to_even():
+    from onnx import TensorProto, helper, numpy_helper
+
+    from superpoint_dpu.quantize.sensitivity import int8_constants
+
+    w = np.array([0.3, 0.375, 0.625, -0.625, 40.0], np.float32)  # codes 1.2, 1.5, 2.5, -2.5, 160 at fix point 2
+    nodes = [
+        helper.make_node("QuantizeLinear", ["w", "s", "z"], ["wq"]),
+        helper.make_node("DequantizeLinear", ["wq", "s", "z"], ["wd"]),
+        helper.make_node("Add", ["x", "wd"], ["y"]),
+    ]
+    inits = [
+        numpy_helper.from_array(w, "w"),
+        numpy_helper.from_array(np.array(0.25, np.float32), "s"),
+        numpy_helper.from_array(np.array(0, np.int8), "z"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [5])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [5])],
+        inits,
+    )
+    constants = int8_constants(helper.make_model(graph))
+    assert list(constants) == ["w"]
+    assert constants["w"].tolist() == [0.25, 0.5, 0.5, -0.5, 31.75]  # ties to even, 160 clipped to 127
+    assert constants["w"].dtype == np.float32
+
+
+def test_the_weight_stage_and_sensitivity_rows_use_the_int8_models_own_values(int8_model, tmp_path):
+    from superpoint_dpu.quantize.sensitivity import int8_constants, sensitivity_table
+
+    path = tmp_path / "moved.onnx"
+    moved = _with_codes_negated(int8_model, path)
+    tensors = check_dpu_quantization(moved)
+    images = _images()
+    plain = {
+        r.stage: r for r in stage_report(int8_model.fp32_model, int8_model.model, tensors, images, progress=False).rows
+    }
+    report = stage_report(int8_model.fp32_model, path, tensors, images, progress=False)
+    rows = {r.stage: r for r in report.rows}
+    # negated first-layer weights wreck the INT8 model, and the weights stage now shows it too
+    assert plain["weights and biases"].keypoints_kept > 0.6 and plain["INT8 model"].keypoints_kept > 0.5
+    assert rows["INT8 model"].keypoints_kept < 0.3 and rows["weights and biases"].keypoints_kept < 0.3
+    assert rows["activations"].keypoints_kept == plain["activations"].keypoints_kept  # FP32's weights there
+    assert report.constants_moved == ["convs.conv1a.weight"]
+    assert "more than one grid step from FP32's" in format_stages(report)
+    one = [t for t in tensors if t.name == "convs.conv1a.weight"]
+    own = sensitivity_table(int8_model.fp32_model, one, np.stack(images), False, int8_constants(moved))
+    rounded = sensitivity_table(int8_model.fp32_model, one, np.stack(images), False)
+    assert own[0].desc_cosine < 0.5 < rounded[0].desc_cosine
