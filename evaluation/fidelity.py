@@ -18,8 +18,10 @@
   not the variation between pair sets, and so understates what another set of pairs would show.
 """
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, replace
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tqdm import tqdm
@@ -63,25 +65,79 @@ class FidelityReport:
         return asdict(self)
 
 
-def tensor_fidelity(fp32: OnnxBackend, int8: EmulationBackend, images: Sequence[np.ndarray]) -> Dict:
-    """SQNR and max error in steps of semi and desc over preprocessed images [H, W]."""
-    stats = {role: {"sqnr": [], "steps": []} for role in ("semi", "desc")}
-    for image in images:
-        ref = fp32.run(float_input(image))
-        got = int8.run(quantize_input(image, int8.input.fix_point))
-        for role in stats:
-            fp = int8.outputs[role].fix_point
-            stats[role]["sqnr"].append(sqnr_db(ref[role], dequantize(got[role], fp)))
-            stats[role]["steps"].append(float(np.abs(ref[role] * 2.0**fp - got[role]).max()))
+def _tensor_errors(fp32_outputs, int8_outputs, int8: EmulationBackend) -> Dict[str, Tuple[float, float]]:
+    """Per output: (SQNR in dB, max error in quantisation steps) of one image's INT8 output against FP32's."""
+    errors = {}
+    for role in ("semi", "desc"):
+        fp = int8.outputs[role].fix_point
+        ref, got = fp32_outputs[role], int8_outputs[role]
+        errors[role] = (sqnr_db(ref, dequantize(got, fp)), float(np.abs(ref * 2.0**fp - got).max()))
+    return errors
+
+
+def _tensor_summary(errors: Sequence[Dict[str, Tuple[float, float]]], int8: EmulationBackend) -> Dict:
+    """The mean and lowest SQNR and the largest error of each output over the images."""
     return {
         role: {
-            "sqnr_db": float(np.mean(s["sqnr"])),
-            "sqnr_db_min": float(np.min(s["sqnr"])),
-            "max_error_steps": float(np.max(s["steps"])),
+            "sqnr_db": float(np.mean([e[role][0] for e in errors])),
+            "sqnr_db_min": float(np.min([e[role][0] for e in errors])),
+            "max_error_steps": float(np.max([e[role][1] for e in errors])),
             "fix_point": int8.outputs[role].fix_point,
         }
-        for role, s in stats.items()
+        for role in ("semi", "desc")
     }
+
+
+@dataclass
+class _ImageResult:
+    """What one image gives every part of the report: both models run once on it."""
+
+    errors: Dict[str, Tuple[float, float]]
+    agreement: Dict[str, Dict[str, float]]  # placement -> {int8_within_1px, ...}
+    cosines: List[float]
+    cells: float
+    features: Dict[str, Features]  # pair configuration -> features (``_features``)
+
+
+def _image_result(sp32: SuperPoint, sp8: SuperPoint, image: np.ndarray) -> _ImageResult:
+    runs = {"fp32": sp32.run_backend(image), "int8": sp8.run_backend(image)}
+    features = _features(sp32, sp8, image, runs)
+    if runs["fp32"].outputs is None:  # a constant image: the pipeline does not run the network, the tensors do
+        errors = _tensor_errors(
+            sp32.backend.run(float_input(image)),
+            sp8.backend.run(quantize_input(image, sp8.backend.input.fix_point)),
+            sp8.backend,
+        )
+    else:
+        errors = _tensor_errors(runs["fp32"].outputs, runs["int8"].outputs, sp8.backend)
+    f32 = features["fp32"]
+    agreement = {}
+    for placement in KEYPOINT_PLACEMENTS:
+        k8 = features[f"int8 {placement}"].keypoints
+        d_int8, d_fp32 = nearest_distances(k8, f32.keypoints), nearest_distances(f32.keypoints, k8)
+        agreement[placement] = {}
+        for t in (1, 3):
+            agreement[placement][f"int8_within_{t}px"] = float(np.mean(d_int8 <= t)) if len(d_int8) else 1.0
+            agreement[placement][f"fp32_within_{t}px"] = float(np.mean(d_fp32 <= t)) if len(d_fp32) else 1.0
+    cosines = []
+    if len(f32):
+        d8 = features["int8 descriptors"].descriptors
+        cosines = (d8 * f32.descriptors).sum(1).tolist()
+    return _ImageResult(errors, agreement, cosines, features["int8 ps-sparse"].cells_evaluated, features)
+
+
+def _image_results(sp32: SuperPoint, sp8: SuperPoint, images, progress: bool, desc: str):
+    """``_image_result`` of each image in turn. An image equal to one of the last two distinct images is not run
+    again: a sequence's reference, read again for each of its pairs (reference, view 2, reference, view 3, ...)."""
+    recent: "OrderedDict[Tuple, _ImageResult]" = OrderedDict()
+    for image in tqdm(images, desc=desc, unit="img", disable=not progress):
+        key = (image.shape, hashlib.sha1(np.ascontiguousarray(image).view(np.uint8)).digest())
+        if key not in recent:
+            recent[key] = _image_result(sp32, sp8, image)
+            if len(recent) > 2:
+                recent.popitem(last=False)
+        recent.move_to_end(key)
+        yield recent[key]
 
 
 def _pair_row(features1, features2, h, height, width) -> Dict[str, float]:
@@ -130,7 +186,10 @@ def fidelity(
     of the emulation ("dpu": half up as on the board, or "onnxruntime": ties to even);
     ``noise_repeats``: pair metrics again on that many grey-level-perturbed copies of the pairs; ``bars``:
     the largest losses allowed ({"prec@3": 0.02, ...}), for a verdict per INT8 placement (evaluation/paired.py);
-    ``stages``: the stage table of evaluation/stages.py (its per-tensor rows on ``sensitivity_images`` images)."""
+    ``stages``: the stage table of evaluation/stages.py (its per-tensor rows on ``sensitivity_images`` images).
+
+    Each model runs once per image, and once per sequence's reference: the tensors, keypoints, descriptors and pair
+    rows all come from that one run (a pair's two images follow each other, so its row is made as they arrive)."""
     if noise_repeats < 0:
         raise SuperPointDpuError(f"noise repeats must be 0 or more, got {noise_repeats}")
     fp32 = OnnxBackend(fp32_model)
@@ -138,37 +197,32 @@ def fidelity(
     if fp32.fixed_size != int8.fixed_size:
         raise ModelError(f"the FP32 model takes {fp32.fixed_size} but the INT8 model {int8.fixed_size}")
     pairs = list(pairs)
-    pre_images = [preprocess(im).image for im in images]
-    pre_images += [preprocess(im).image for p in pairs for im in (p.image1, p.image2)]
+    pair_images = [preprocess(im).image for p in pairs for im in (p.image1, p.image2)]
+    pre_images = [preprocess(im).image for im in images] + pair_images
     if not pre_images:
         raise SuperPointDpuError("fidelity needs images or homography pairs")
-    tensors = tensor_fidelity(fp32, int8, tqdm(pre_images, desc="tensors", unit="img", disable=not progress))
-
     sp32 = SuperPoint(fp32, max_keypoints=max_keypoints)
     sp8 = SuperPoint(int8, max_keypoints=max_keypoints)
     agree = {p: {f"{a}_within_{t}px": [] for a in ("int8", "fp32") for t in (1, 3)} for p in KEYPOINT_PLACEMENTS}
-    cosines, cells = [], []
-    for image in tqdm(pre_images, desc="keypoints", unit="img", disable=not progress):
-        f32 = sp32.detect(image)
-        f8 = sp8.detect_placements(image, ("ps-sparse", *KEYPOINT_PLACEMENTS))
+    errors, cosines, cells, pair_rows = [], [], [], []
+    first, previous = len(pre_images) - len(pair_images), None  # the pairs' images come last, two by two
+    for k, result in enumerate(_image_results(sp32, sp8, pre_images, progress, "images")):
+        errors.append(result.errors)
         for placement, rows in agree.items():
-            k8 = f8[placement].keypoints
-            d_int8, d_fp32 = nearest_distances(k8, f32.keypoints), nearest_distances(f32.keypoints, k8)
-            for t in (1, 3):
-                rows[f"int8_within_{t}px"].append(float(np.mean(d_int8 <= t)) if len(d_int8) else 1.0)
-                rows[f"fp32_within_{t}px"].append(float(np.mean(d_fp32 <= t)) if len(d_fp32) else 1.0)
-        if len(f32):
-            raw = int8.run(quantize_input(image, int8.input.fix_point))["desc"][0]
-            d8 = sample_descriptors(raw, f32.keypoints)
-            cosines.extend((d8 * f32.descriptors).sum(1).tolist())
-        cells.append(f8["ps-sparse"].cells_evaluated)
+            for key, value in result.agreement[placement].items():
+                rows[key].append(value)
+        cosines.extend(result.cosines)
+        cells.append(result.cells)
+        if k >= first and (k - first) % 2:
+            pair_rows.append(pair_row(pairs[(k - first) // 2], previous.features, result.features))
+        previous = result
     report = FidelityReport(
         str(fp32_model),
         str(int8_model),
         rounding,
         list(int8.fixed_size),
         len(pre_images),
-        tensors,
+        _tensor_summary(errors, int8),
         _agreement(agree["ps"]),
         {
             "median": float(np.median(cosines)) if cosines else float("nan"),
@@ -178,15 +232,17 @@ def fidelity(
         keypoints_by_placement={p: _agreement(rows) for p, rows in agree.items() if p != "ps"},
     )
     if pairs:
-        report.pair_rows, report.pairs = pair_metrics(sp32, sp8, pairs, progress)
+        report.pair_rows, report.pairs = pair_rows, pair_means(pair_rows)
         metrics = list(dict.fromkeys(list(PAIRED_METRICS) + list(bars or {})))
         for config in report.pairs:
             if config != "fp32":
                 report.paired += [d.to_dict() for d in compare(report.pair_rows, "fp32", config, metrics, bars)]
         for k in range(noise_repeats):
             rng = np.random.default_rng(k)
-            _, means = pair_metrics(sp32, sp8, pairs, progress, lambda im: grey_level_noise(im, rng))
-            for config, m in means.items():
+            noisy = [preprocess(grey_level_noise(im, rng)).image for p in pairs for im in (p.image1, p.image2)]
+            results = _image_results(sp32, sp8, noisy, progress, f"noise {k + 1}")
+            rows = [pair_row(pair, next(results).features, next(results).features) for pair in pairs]
+            for config, m in pair_means(rows).items():
                 for metric in NOISE_METRICS:
                     report.noise.setdefault(config, {}).setdefault(metric, []).append(m[metric])
     if sensitivity_images:
@@ -229,9 +285,10 @@ def _swapped(points: Features, run: BackendRun) -> Features:
     return replace(points, descriptors=sample_descriptors(run.outputs["desc"][0], xy))
 
 
-def _features(sp32: SuperPoint, sp8: SuperPoint, image: np.ndarray) -> Dict[str, Features]:
-    """One image's features for every pair configuration: fp32, int8 PLACEMENT, and the SWAPPED ones."""
-    runs = {"fp32": sp32.run_backend(image), "int8": sp8.run_backend(image)}
+def _features(sp32: SuperPoint, sp8: SuperPoint, image: np.ndarray, runs=None) -> Dict[str, Features]:
+    """One image's features for every pair configuration: fp32, int8 PLACEMENT, and the SWAPPED ones. ``runs``:
+    both backends' runs of ``image`` ({"fp32": ..., "int8": ...}) when already made."""
+    runs = runs or {"fp32": sp32.run_backend(image), "int8": sp8.run_backend(image)}
     out = {"fp32": sp32.report(runs["fp32"])}
     out.update({f"int8 {p}": f for p, f in sp8.finish(runs["int8"], PLACEMENTS).items()})
     for config, (points, descriptors) in SWAPPED.items():
@@ -239,29 +296,19 @@ def _features(sp32: SuperPoint, sp8: SuperPoint, image: np.ndarray) -> Dict[str,
     return out
 
 
-def pair_metrics(
-    sp32: SuperPoint,
-    sp8: SuperPoint,
-    pairs,
-    progress: bool = True,
-    perturb: Optional[Callable[[np.ndarray], np.ndarray]] = None,
-):
-    """(per-pair rows, means per configuration) for FP32, INT8 x each placement and the SWAPPED heads;
-    ``perturb`` is applied to every image first (FP32 and INT8 see the same perturbed image)."""
-    rows = []
-    for pair in tqdm(pairs, desc="pairs", unit="pair", disable=not progress):
-        if perturb is not None:
-            pair = replace(pair, image1=perturb(pair.image1), image2=perturb(pair.image2))
-        height, width = pair.image1.shape[:2]
-        first, second = _features(sp32, sp8, pair.image1), _features(sp32, sp8, pair.image2)
-        row = {"pair": pair.name}
-        row.update({c: _pair_row(first[c], second[c], pair.h, height, width) for c in first})
-        rows.append(row)
+def pair_row(pair, features1: Dict[str, Features], features2: Dict[str, Features]) -> Dict:
+    """One pair's row: the metrics of each configuration (FP32, INT8 x each placement, the SWAPPED heads) from its
+    two images' ``_features``."""
+    height, width = pair.image1.shape[:2]
+    row = {"pair": pair.name}
+    row.update({c: _pair_row(features1[c], features2[c], pair.h, height, width) for c in features1})
+    return row
+
+
+def pair_means(rows: Sequence[Dict]) -> Dict[str, Dict[str, float]]:
+    """The mean of each metric per configuration over the pair rows."""
     configs = [k for k in rows[0] if k != "pair"]
-    means = {
-        c: {m: float(np.mean([r[c][m] for r in rows])) for m in rows[0][c] if m != "corner_error"} for c in configs
-    }
-    return rows, means
+    return {c: {m: float(np.mean([r[c][m] for r in rows])) for m in rows[0][c] if m != "corner_error"} for c in configs}
 
 
 def _interval_text(interval) -> str:

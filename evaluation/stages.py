@@ -35,6 +35,7 @@ from ..runtime.nms import nms
 from ..runtime.postprocess import postprocess
 from ..runtime.preprocess import quantize_input
 from ..runtime.softmax import cell_probabilities
+from .paired import mean_interval
 
 SCORE_BINS = (0.015, 0.03, 0.06, 0.12, 1.0)  # FP32 score bins of the lost-point table (the threshold first)
 
@@ -46,6 +47,7 @@ class StageRow:
     keypoints_kept_p10: float
     keypoints: float  # mean keypoints of this stage
     fp32_keypoints: float
+    keypoints_kept_interval: List[float] = field(default_factory=lambda: [float("nan")] * 2)  # 95 %, over images
 
 
 @dataclass
@@ -182,6 +184,7 @@ def stage_report(
             float(np.percentile(v, 10)),
             float(np.mean(counts[name])),
             float(np.mean(fp32_counts)),
+            list(mean_interval(v)),
         )
         for name, v in kept.items()
     ]
@@ -241,12 +244,14 @@ def per_tensor_table(
 def format_stages(report: StageReport, limit: int = 10) -> str:
     lines = [
         f"where the keypoints go ({report.images} images; kept: FP32 points with a point within 1 px)",
-        f"{'stage (alone, the rest float)':<30} {'kept':>6} {'p10':>6} {'points':>7} {'FP32':>6}",
+        f"{'stage (alone, the rest float)':<30} {'kept':>6} {'95 % over the images':>20} {'p10':>6} {'points':>7} "
+        f"{'FP32':>6}",
     ]
     for r in report.rows:
+        low, high = r.keypoints_kept_interval
         lines.append(
-            f"{r.stage:<30} {r.keypoints_kept:>6.3f} {r.keypoints_kept_p10:>6.3f} {r.keypoints:>7.0f} "
-            f"{r.fp32_keypoints:>6.0f}"
+            f"{r.stage:<30} {r.keypoints_kept:>6.3f} {f'[{low:.3f}, {high:.3f}]':>20} {r.keypoints_kept_p10:>6.3f} "
+            f"{r.keypoints:>7.0f} {r.fp32_keypoints:>6.0f}"
         )
     s = report.lost
     total = max(s["lost"], 1)

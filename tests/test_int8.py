@@ -297,3 +297,31 @@ def test_the_input_rounding_is_the_quantizers_and_any_rule_agrees_on_pixels():
         half_up = quantize_input(pixels, fp)[0, ..., 0]
         assert np.array_equal(half_up, float2fix(pixels, fp, 8, "STD_ROUND"))
         assert np.array_equal(half_up, np.clip(np.floor(pixels * np.float32(2.0**fp) + 0.5), -128, 127))
+
+
+def test_fidelity_runs_each_sequence_reference_once_and_gives_each_pair_its_own_row(int8_model, tmp_path, monkeypatch):
+    import shutil
+
+    import cv2
+
+    from superpoint_dpu.evaluation.fidelity import fidelity
+    from superpoint_dpu.evaluation.hpatches import load_pairs
+
+    seq = tmp_path / "pairs" / "boat"
+    seq.mkdir(parents=True)
+    shutil.copy(BOAT / "1.png", seq / "1.png")
+    view = cv2.imread(str(BOAT / "2.png"), cv2.IMREAD_GRAYSCALE)
+    for k, gain in ((2, 1.0), (3, 0.8), (4, 0.6)):  # three views: the same geometry, other brightness
+        cv2.imwrite(str(seq / f"{k}.png"), np.clip(view * gain, 0, 255).astype(np.uint8))
+        shutil.copy(BOAT / "H_1_2", seq / f"H_1_{k}")
+    pairs = list(load_pairs(seq.parent, (H, W)))
+    assert len(pairs) == 3
+    runs = []
+    original = EmulationBackend.run
+    monkeypatch.setattr(EmulationBackend, "run", lambda self, x: runs.append(1) or original(self, x))
+    report = fidelity(int8_model.fp32_model, int8_model.model, pairs=pairs, progress=False)
+    assert len(runs) == 4  # the reference once, each view once
+    assert report.images == 6 and len(report.pair_rows) == 3  # every pair's two images still count
+    for pair, row in zip(pairs, report.pair_rows):  # each row as if its pair were scored alone
+        alone = fidelity(int8_model.fp32_model, int8_model.model, pairs=[pair], progress=False).pair_rows[0]
+        assert row == alone

@@ -116,6 +116,8 @@ def test_stage_table_on_the_shipped_pair(int8_model):
     ]
     for r in rows.values():
         assert 0.0 <= r.keypoints_kept_p10 <= r.keypoints_kept <= 1.0 and r.fp32_keypoints > 20
+        low, high = r.keypoints_kept_interval  # bootstrap over the 2 images
+        assert 0.0 <= low <= r.keypoints_kept <= high <= 1.0
     # one grid alone costs less than all of them
     assert rows["input"].keypoints_kept > rows["INT8 model"].keypoints_kept
     assert rows["semi output"].keypoints_kept > rows["INT8 model"].keypoints_kept
