@@ -379,4 +379,17 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[${pair#*:}]}" "${
       $B eval compare "$H/${set}_qat350c.json" --a fp32 --b "$b" --metrics prec@3 H@3 AUC@3 AUC@10 matches
     done | tee "$H/${set}_heads.txt"
   done
+
+  # 14. where the shipped model's keypoints go, stage by stage, on the reference views of every held-out set
+  # (docs/HELD_OUT.md, "Where the shipped model's keypoints go"): the weight stage at the model's own trained values,
+  # and the per-tensor rows on 4 indoor views
+  G="$O/stages"
+  mkdir -p "$G"
+  declare -A GREFS=([real]="$Y/refs/real" [outdoor]="$Y/refs/outdoor" [indoor]="$Y/refs/indoor")
+  [ -n "${SUPERGLUE:-}" ] && GREFS[indoor_x]="$X/indoor_x_images"
+  for r in "${!GREFS[@]}"; do
+    n=0 && [ "$r" = indoor ] && n=4
+    [ -f "$G/fid_${r}_qat350c.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qat350c]}" \
+        --images "${GREFS[$r]}" --sensitivity-images $n --stages --json "$G/fid_${r}_qat350c.json" > "$G/fid_${r}.txt"
+  done
 fi
