@@ -52,6 +52,11 @@ def coarse_cosine(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
     return float(np.median(num / np.maximum(den, 1e-30)))
 
 
+def _on_grid(values: np.ndarray, fix_point: int) -> np.ndarray:
+    """FP32 constants rounded half away from zero to the int8 grid of ``fix_point`` and clipped to it."""
+    return fix2float(float2fix(values, fix_point, 8, "STD_ROUND"), fix_point)
+
+
 def int8_constants(int8_model) -> Dict[str, np.ndarray]:
     """The dequantised weights and biases of a QDQ ``int8_model``, keyed by their float names (as in the FP32 model).
 
@@ -88,8 +93,7 @@ def constants_moved(fp32_model, constants: Dict[str, np.ndarray], tensors: Seque
     for t in tensors:
         if t.kind == "activation" or t.name not in fp32 or t.name not in constants:
             continue
-        rounded = fix2float(float2fix(fp32[t.name], t.fix_point, 8, "STD_ROUND"), t.fix_point)
-        if np.abs(constants[t.name] - rounded).max(initial=0.0) > 1.5 * 2.0**-t.fix_point:
+        if np.abs(constants[t.name] - _on_grid(fp32[t.name], t.fix_point)).max(initial=0.0) > 1.5 * 2.0**-t.fix_point:
             moved.append(t.name)
     return moved
 
@@ -126,7 +130,7 @@ def _with_one_quantized(model, tensor: QuantizedTensor, constants: Optional[Dict
                 )
             q = q.astype(values.dtype)
         else:
-            q = fix2float(float2fix(values, tensor.fix_point, 8, "STD_ROUND"), tensor.fix_point).astype(values.dtype)
+            q = _on_grid(values, tensor.fix_point).astype(values.dtype)
         init.CopyFrom(numpy_helper.from_array(q, init.name))
         return m
     produced = {o for n in m.graph.node for o in n.output} | {i.name for i in m.graph.input}

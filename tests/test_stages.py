@@ -16,7 +16,7 @@ from superpoint_dpu.evaluation.stages import classify_lost, format_stages, kept_
 from superpoint_dpu.quantize.bias_correction import _mean_outputs, correct_biases, correctable_convs
 from superpoint_dpu.quantize.calibration import load_calibration_set
 from superpoint_dpu.quantize.outliers import _fp32_name
-from superpoint_dpu.quantize.ptq import PtqConfig, check_dpu_quantization, quantize_superpoint
+from superpoint_dpu.quantize.ptq import PtqConfig, QuantizationError, check_dpu_quantization, quantize_superpoint
 from superpoint_dpu.runtime.preprocess import fit_to_size, to_grey_float
 
 
@@ -201,7 +201,7 @@ def _with_codes_negated(int8_model, path, name="convs.conv1a.weight"):
 def test_int8_constants_are_the_models_own_dequantised_values(int8_model, tmp_path):
     from onnx import numpy_helper
 
-    from superpoint_dpu.quantize.sensitivity import constants_moved, int8_constants
+    from superpoint_dpu.quantize.sensitivity import constants_moved, int8_constants, with_quantized
 
     model = onnx.load(int8_model.model)
     tensors = check_dpu_quantization(model)
@@ -213,6 +213,9 @@ def test_int8_constants_are_the_models_own_dequantised_values(int8_model, tmp_pa
     assert constants_moved(fp32, constants, tensors) == []  # plain PTQ: FP32's values on the grid
     moved = _with_codes_negated(int8_model, tmp_path / "moved.onnx")
     assert constants_moved(fp32, int8_constants(moved), tensors) == ["convs.conv1a.weight"]
+    one = [t for t in tensors if t.name == "convs.conv1a.weight"]
+    with pytest.raises(QuantizationError, match="pass the FP32 model the INT8 model was made from"):
+        with_quantized(fp32, one, {"convs.conv1a.weight": np.zeros((3, 3), np.float32)})  # another network's
 
 
 def test_int8_constants_round_float_weights_behind_a_quantizer_half_to_even():
