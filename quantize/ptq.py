@@ -12,6 +12,7 @@ import contextlib
 import io
 import math
 import os
+import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -78,9 +79,40 @@ class PtqReport:
         return asdict(self)
 
 
+STALE_BUILD_LOCK_S = 600  # amd-quark builds its kernels in about 2 min on 2 cores; a lock older than this is stale
+
+
+def check_quark_build_lock(max_age_s: float = STALE_BUILD_LOCK_S) -> None:
+    """QuantizationError if a killed run left amd-quark's kernel build locked.
+
+    On first import amd-quark compiles its custom ops with torch's cpp_extension. That holds a ``lock`` file in the
+    extension's build folder and deletes it when the build ends, even on an exception. A process killed mid-build
+    (SIGKILL or SIGTERM: the OOM killer, a Jupyter kernel restart) leaves the file behind, and every later import
+    waits for it forever without a word. The build folders are under ``TORCH_EXTENSIONS_DIR`` when set (as torch
+    reads it), else under torch's default build root.
+    """
+    roots = [Path(os.environ["TORCH_EXTENSIONS_DIR"])] if os.environ.get("TORCH_EXTENSIONS_DIR") else []
+    if not roots:
+        from torch.utils.cpp_extension import get_default_build_root
+
+        roots = [Path(get_default_build_root())]
+    now = time.time()
+    for root in roots:
+        for lock in sorted([*root.glob("quark*/lock"), *root.glob("*/quark*/lock")]):
+            age = now - lock.stat().st_mtime
+            if age > max_age_s:
+                raise QuantizationError(
+                    f"{lock} is {age / 60:.0f} min old: a run was killed while amd-quark built its kernels, and "
+                    "importing amd-quark would wait for it forever; delete that file (no other quantisation is "
+                    "running) and run again"
+                )
+
+
 def _quark_config(config: PtqConfig, num_images: int, verbose: bool = False):
     if not verbose:  # amd-quark logs pages of tables at INFO level
         os.environ.setdefault("QUARK_LOG_LEVEL", "error")
+    if "quark.onnx" not in sys.modules:
+        check_quark_build_lock()
     require("quark.onnx", "host")
     from quark.onnx import AdaQuantConfig, AdaRoundConfig, CalibMethod, QConfig, QLayerConfig, XInt8Spec
 

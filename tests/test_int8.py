@@ -325,3 +325,25 @@ def test_fidelity_runs_each_sequence_reference_once_and_gives_each_pair_its_own_
     for pair, row in zip(pairs, report.pair_rows):  # each row as if its pair were scored alone
         alone = fidelity(int8_model.fp32_model, int8_model.model, pairs=[pair], progress=False).pair_rows[0]
         assert row == alone
+
+
+def test_a_stale_quark_build_lock_is_an_error_naming_the_file(tmp_path, monkeypatch):
+    import os
+    import sys
+    import time
+
+    from superpoint_dpu.quantize.ptq import STALE_BUILD_LOCK_S, PtqConfig, _quark_config, check_quark_build_lock
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    check_quark_build_lock()  # no build folder yet
+    lock = tmp_path / "quark_custom_ops_stable_abi" / "lock"
+    lock.parent.mkdir()
+    lock.touch()
+    check_quark_build_lock()  # a build under way: torch's own wait is right
+    old = time.time() - STALE_BUILD_LOCK_S - 60
+    os.utime(lock, (old, old))
+    with pytest.raises(QuantizationError, match="quark_custom_ops_stable_abi/lock is 11 min old.*delete that file"):
+        check_quark_build_lock()
+    monkeypatch.delitem(sys.modules, "quark.onnx", raising=False)
+    with pytest.raises(QuantizationError, match="killed while amd-quark built its kernels"):
+        _quark_config(PtqConfig(), 4)  # before amd-quark is imported, not after a hang
