@@ -91,21 +91,21 @@ def check_quark_build_lock(max_age_s: float = STALE_BUILD_LOCK_S) -> None:
     waits for it forever without a word. The build folders are under ``TORCH_EXTENSIONS_DIR`` when set (as torch
     reads it), else under torch's default build root.
     """
-    roots = [Path(os.environ["TORCH_EXTENSIONS_DIR"])] if os.environ.get("TORCH_EXTENSIONS_DIR") else []
-    if not roots:
-        from torch.utils.cpp_extension import get_default_build_root
-
-        roots = [Path(get_default_build_root())]
-    now = time.time()
-    for root in roots:
-        for lock in sorted([*root.glob("quark*/lock"), *root.glob("*/quark*/lock")]):
-            age = now - lock.stat().st_mtime
-            if age > max_age_s:
-                raise QuantizationError(
-                    f"{lock} is {age / 60:.0f} min old: a run was killed while amd-quark built its kernels, and "
-                    "importing amd-quark would wait for it forever; delete that file (no other quantisation is "
-                    "running) and run again"
-                )
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if not root:
+        try:
+            from torch.utils.cpp_extension import get_default_build_root
+        except ImportError:
+            return  # no torch: require() then names the missing extra
+        root = get_default_build_root()
+    for lock in sorted([*Path(root).glob("quark*/lock"), *Path(root).glob("*/quark*/lock")]):
+        age = time.time() - lock.stat().st_mtime
+        if age > max_age_s:
+            raise QuantizationError(
+                f"{lock} is {age / 60:.0f} min old: a run was killed while amd-quark built its kernels, and "
+                "importing amd-quark would wait for it forever; delete that file (no other quantisation is "
+                "running) and run again"
+            )
 
 
 def _quark_config(config: PtqConfig, num_images: int, verbose: bool = False):
