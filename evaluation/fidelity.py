@@ -1,6 +1,9 @@
 """How faithful the INT8 model is to FP32: tensors, keypoints, descriptors, matching, per layer.
 
-* per output tensor: SQNR (dB) and the max error in quantisation steps of the INT8 output;
+* per output tensor: SQNR (dB) and the max error in quantisation steps of the INT8 output; the SQNR again as the
+  post-processing reads the output (``semi`` as the softmax's heatmap, ``desc`` normalised per cell; a QAT model is
+  free to shift a cell's logits or scale its descriptor), and the share of cells where FP32's values leave the output
+  grid's range (the border cells of ``desc``, whose outliers alone decide its raw SQNR);
 * keypoints: fraction of INT8 keypoints within 1 / 3 px of an FP32 keypoint, and the reverse;
 * descriptors: cosine between FP32 and INT8 descriptors sampled at the FP32 keypoints;
 * homography pairs: matches, matching precision @1/@3 px and homography correctness @3 px
@@ -65,23 +68,45 @@ class FidelityReport:
         return asdict(self)
 
 
-def _tensor_errors(fp32_outputs, int8_outputs, int8: EmulationBackend) -> Dict[str, Tuple[float, float]]:
-    """Per output: (SQNR in dB, max error in quantisation steps) of one image's INT8 output against FP32's."""
+def _as_read(role: str, values: np.ndarray) -> np.ndarray:
+    """An output as the post-processing reads it, NHWC: ``semi`` as the heatmap (each cell's softmax, its 64 pixel
+    classes), ``desc`` L2-normalised per cell. Neither sees a shift of a cell's logits or the length of its
+    descriptor, which a QAT model is free to change, nor a clipped dustbin logit of a flat cell."""
+    values = values.astype(np.float64)
+    if role == "semi":
+        e = np.exp(values - values.max(-1, keepdims=True))
+        return (e / e.sum(-1, keepdims=True))[..., :-1]
+    return values / np.maximum(np.linalg.norm(values, axis=-1, keepdims=True), 1e-30)
+
+
+def _tensor_errors(fp32_outputs, int8_outputs, int8: EmulationBackend) -> Dict[str, Tuple[float, ...]]:
+    """Per output, of one image's INT8 output against FP32's: (SQNR in dB, max error in quantisation steps, SQNR as
+    the post-processing reads them (``_as_read``), the share of cells where FP32 leaves the output grid's range)."""
     errors = {}
     for role in ("semi", "desc"):
         fp = int8.outputs[role].fix_point
         ref, got = fp32_outputs[role], int8_outputs[role]
-        errors[role] = (sqnr_db(ref, dequantize(got, fp)), float(np.abs(ref * 2.0**fp - got).max()))
+        steps = ref * 2.0**fp
+        errors[role] = (
+            sqnr_db(ref, dequantize(got, fp)),
+            float(np.abs(steps - got).max()),
+            sqnr_db(_as_read(role, ref), _as_read(role, dequantize(got, fp))),
+            float(np.mean(((steps < -128.5) | (steps > 127.5)).any(-1))),
+        )
     return errors
 
 
-def _tensor_summary(errors: Sequence[Dict[str, Tuple[float, float]]], int8: EmulationBackend) -> Dict:
-    """The mean and lowest SQNR and the largest error of each output over the images."""
+def _tensor_summary(errors: Sequence[Dict[str, Tuple[float, ...]]], int8: EmulationBackend) -> Dict:
+    """The mean and lowest SQNR (raw and as read), the largest error and the mean share of cells out of range of
+    each output over the images."""
     return {
         role: {
             "sqnr_db": float(np.mean([e[role][0] for e in errors])),
             "sqnr_db_min": float(np.min([e[role][0] for e in errors])),
             "max_error_steps": float(np.max([e[role][1] for e in errors])),
+            "sqnr_as_read_db": float(np.mean([e[role][2] for e in errors])),
+            "sqnr_as_read_db_min": float(np.min([e[role][2] for e in errors])),
+            "cells_out_of_range": float(np.mean([e[role][3] for e in errors])),
             "fix_point": int8.outputs[role].fix_point,
         }
         for role in ("semi", "desc")
@@ -92,7 +117,7 @@ def _tensor_summary(errors: Sequence[Dict[str, Tuple[float, float]]], int8: Emul
 class _ImageResult:
     """What one image gives every part of the report: both models run once on it."""
 
-    errors: Dict[str, Tuple[float, float]]
+    errors: Dict[str, Tuple[float, ...]]
     agreement: Dict[str, Dict[str, float]]  # placement -> {int8_within_1px, ...}
     cosines: List[float]
     cells: float
@@ -318,15 +343,26 @@ def _interval_text(interval) -> str:
     return f" (FP32 within 1 px: 95 % interval over the images [{interval[0]:.3f}, {interval[1]:.3f}])"
 
 
+READ_AS = {"semi": "as the heatmap (softmax)", "desc": "per cell normalised, as matching reads it"}
+
+
+def _format_tensor(role: str, t: Dict) -> str:
+    """One output's line; a report written before the as-read SQNR existed gives the raw one only."""
+    line = f"{role}: SQNR {t['sqnr_db']:.1f} dB (min {t['sqnr_db_min']:.1f})"
+    if "sqnr_as_read_db" in t:
+        line += f", {t['sqnr_as_read_db']:.1f} dB (min {t['sqnr_as_read_db_min']:.1f}) {READ_AS[role]}"
+    line += f"; max error {t['max_error_steps']:.0f} steps of 2^{-t['fix_point']}"
+    if t.get("cells_out_of_range"):
+        line += f", FP32 beyond the grid's range in {100 * t['cells_out_of_range']:.2f} % of the cells"
+    return line
+
+
 def format_report(report: FidelityReport) -> str:
     t = report.tensors
     lines = [
         f"fidelity of {report.int8_model} against {report.fp32_model} at {report.size[0]}x{report.size[1]}, "
         f"{report.images} images, emulation rounding {report.rounding}",
-        f"semi: SQNR {t['semi']['sqnr_db']:.1f} dB (min {t['semi']['sqnr_db_min']:.1f}), max error "
-        f"{t['semi']['max_error_steps']:.0f} steps of 2^{-t['semi']['fix_point']}",
-        f"desc: SQNR {t['desc']['sqnr_db']:.1f} dB (min {t['desc']['sqnr_db_min']:.1f}), max error "
-        f"{t['desc']['max_error_steps']:.0f} steps of 2^{-t['desc']['fix_point']}",
+        *(_format_tensor(role, t[role]) for role in ("semi", "desc")),
         *(
             "keypoints{}: INT8 within 1/3 px of FP32 {:.3f}/{:.3f}; FP32 within 1/3 px of INT8 {:.3f}/{:.3f}{}".format(
                 "" if placement == "ps" else f" ({placement})",

@@ -347,3 +347,37 @@ def test_a_stale_quark_build_lock_is_an_error_naming_the_file(tmp_path, monkeypa
     monkeypatch.delitem(sys.modules, "quark.onnx", raising=False)
     with pytest.raises(QuantizationError, match="killed while amd-quark built its kernels"):
         _quark_config(PtqConfig(), 4)  # before amd-quark is imported, not after a hang
+
+
+def test_the_outputs_sqnr_as_read_ignores_what_the_post_processing_ignores():
+    """A cell's logits shifted alike and a cell's descriptor scaled change nothing downstream: their raw SQNR says
+    otherwise, the as-read one does not; an FP32 value beyond the int8 range is counted in its cell."""
+    from types import SimpleNamespace
+
+    from superpoint_dpu.evaluation.fidelity import _format_tensor, _tensor_errors, _tensor_summary
+
+    rng = np.random.default_rng(0)
+    fix = {"semi": 3, "desc": 7}
+    int8 = SimpleNamespace(outputs={r: SimpleNamespace(fix_point=f) for r, f in fix.items()})
+    semi = np.round(rng.normal(0, 2, (1, 6, 8, 65)) * 8) / 8
+    desc = np.round(rng.uniform(-0.3, 0.3, (1, 6, 8, 256)) * 128) / 128
+    shifted = semi + rng.integers(-3, 4, (1, 6, 8, 1))  # whole logits, still on the 2^-3 grid
+    scaled = desc * 2.0  # on the grid, within range
+    codes = {"semi": shifted * 8, "desc": scaled * 128}
+    desc_ref = desc.copy()
+    desc_ref[0, 0, 0, 5] = 3.0  # beyond the 2^-7 grid's [-1, 127/128] in one cell of 48
+    errors = _tensor_errors({"semi": semi, "desc": desc_ref}, codes, int8)
+    for role in ("semi", "desc"):
+        raw, _, as_read, _ = errors[role]
+        assert raw < 10 and as_read > raw + 10
+    assert errors["semi"][2] > 200 and errors["semi"][3] == 0.0  # equal up to float64 rounding
+    assert errors["desc"][3] == pytest.approx(1 / 48)
+    summary = _tensor_summary([errors], int8)
+    line = _format_tensor("desc", summary["desc"])
+    assert "as matching reads it" in line and "2.08 % of the cells" in line
+    old = {k: summary["semi"][k] for k in ("sqnr_db", "sqnr_db_min", "max_error_steps", "fix_point")}
+    assert _format_tensor("semi", old) == "semi: SQNR %.1f dB (min %.1f); max error %.0f steps of 2^-3" % (
+        old["sqnr_db"],
+        old["sqnr_db_min"],
+        old["max_error_steps"],
+    )
