@@ -392,4 +392,47 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[${pair#*:}]}" "${
     [ -f "$G/fid_${r}_qat350c.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qat350c]}" \
         --images "${GREFS[$r]}" --sensitivity-images $n --stages --json "$G/fid_${r}_qat350c.json" > "$G/fid_${r}.txt"
   done
+
+  # 15. two candidates judged on the validation by rules written before their results (docs/HELD_OUT.md, "A soup of
+  # three seeds, and 700 steps"): soup123, seeds 1-3's checkpoints averaged (float tensors by their mean, each fix
+  # point the median of the checkpoints' rounded ones), exported with --match-count, and the same with one code fewer
+  # (soup123m1, information only); qats3c700, seed 3's checkpoint resumed to --steps 700
+  mkdir -p "$P/soup123" "$P/qats3c700" "$P/soup123m1"
+  [ -f "$P/soup123/checkpoint.pt" ] || ${PYTHON:-python} -c "import sys, torch
+from superpoint_dpu.quantize.qat.checkpoints import load_qat_model, save_checkpoint
+out, paths = sys.argv[1], sys.argv[2:]
+payloads = [torch.load(p, map_location='cpu', weights_only=True) for p in paths]
+model = load_qat_model(paths[0])[0]
+mean = {}
+for k, v in payloads[0]['model'].items():
+    vals = [q['model'][k] for q in payloads]
+    if k.endswith('fix_point'):
+        mean[k] = torch.stack([torch.round(x.float()) for x in vals]).median(0).values.to(v.dtype)
+    else:
+        mean[k] = sum(x.float() for x in vals) / len(vals) if v.is_floating_point() else v
+model.load_state_dict(mean)
+save_checkpoint(out, model, None, step=payloads[0]['step'], state=payloads[0]['state'])" "$P/soup123/checkpoint.pt" \
+      "$P/qats1c/checkpoint.pt" "$P/qats2c/checkpoint.pt" "$P/qats3c/checkpoint.pt"
+  cp -n "$P/qats3c/checkpoint.pt" "$P/qats3c700/"
+  for run in soup123:1:350 qats3c700:3:700; do
+    IFS=: read -r name seed steps <<< "$run"
+    # shellcheck disable=SC2086
+    [ -f "$P/$name/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude \
+        "$S/homography" "$S/images" --out "$P/$name" --weights optical --bits 8 --objective fidelity \
+        --image-size 480x640 --steps "$steps" --match-count --seed "$seed"
+    CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"
+  done
+  CAND[soup123m1]="$P/soup123m1/superpoint_qat_int8_480x640.onnx"
+  [ -f "${CAND[soup123m1]}" ] || ${PYTHON:-python} -c "import onnx, sys
+from superpoint_dpu.quantize.count_calibration import shift_detector_bias as s
+onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAND[soup123m1]}"
+  for name in soup123 soup123m1 qats3c700; do
+    for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" "$name"; done
+    [ -f "$V/fid_indoor_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+        --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_${name}.json"
+    [ -f "$V/fid_kitti_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+        --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_${name}.json"
+    $B eval compare "$V/val_indoor_qat350c.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
+        --metrics prec@3 H@3 AUC@3 AUC@10 matches
+  done
 fi
