@@ -395,8 +395,9 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[${pair#*:}]}" "${
 
   # 15. two candidates judged on the validation by rules written before their results (docs/HELD_OUT.md, "A soup of
   # three seeds, and 700 steps"): soup123, seeds 1-3's checkpoints averaged (float tensors by their mean, each fix
-  # point the median of the checkpoints' rounded ones), exported with --match-count, and the same with one code fewer
-  # (soup123m1, information only); qats3c700, seed 3's checkpoint resumed to --steps 700
+  # point the median of the checkpoints' rounded ones), exported with the 0 codes --match-count chose when it could
+  # only add codes, and the same with one code fewer (soup123m1: what --match-count chooses since, byte for byte);
+  # qats3c700, seed 3's checkpoint resumed to --steps 700 with --match-count
   mkdir -p "$P/soup123" "$P/qats3c700" "$P/soup123m1"
   [ -f "$P/soup123/checkpoint.pt" ] || ${PYTHON:-python} -c "import sys, torch
 from superpoint_dpu.quantize.qat.checkpoints import load_qat_model, save_checkpoint
@@ -414,12 +415,12 @@ model.load_state_dict(mean)
 save_checkpoint(out, model, None, step=payloads[0]['step'], state=payloads[0]['state'])" "$P/soup123/checkpoint.pt" \
       "$P/qats1c/checkpoint.pt" "$P/qats2c/checkpoint.pt" "$P/qats3c/checkpoint.pt"
   cp -n "$P/qats3c/checkpoint.pt" "$P/qats3c700/"
-  for run in soup123:1:350 qats3c700:3:700; do
-    IFS=: read -r name seed steps <<< "$run"
+  for run in soup123:1:350: qats3c700:3:700:--match-count; do
+    IFS=: read -r name seed steps count <<< "$run"
     # shellcheck disable=SC2086
     [ -f "$P/$name/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude \
         "$S/homography" "$S/images" --out "$P/$name" --weights optical --bits 8 --objective fidelity \
-        --image-size 480x640 --steps "$steps" --match-count --seed "$seed"
+        --image-size 480x640 --steps "$steps" $count --seed "$seed"
     CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"
   done
   CAND[soup123m1]="$P/soup123m1/superpoint_qat_int8_480x640.onnx"

@@ -1,8 +1,10 @@
-"""Point-count calibration of an INT8 model: its detector bias raised by whole codes until it finds FP32's points.
+"""Point-count calibration of an INT8 model: its detector bias moved by whole codes until it finds FP32's points.
 
 A QAT INT8 model can follow FP32's heatmap closely and still sit a little below it near the detection
 threshold, so it finds a few per cent fewer points, and FP32 points it misses count against it in the
-keypoints-kept measure (docs/HELD_OUT.md, "The indoor validation"). Adding the same number of bias codes to
+keypoints-kept measure (docs/HELD_OUT.md, "The indoor validation"); another can sit above it and find more,
+less precise ones (a soup of seeds found 4.6 % more: docs/HELD_OUT.md, "A soup of three seeds"). Adding the same
+number of bias codes to
 the 64 pixel classes of the detector head's last conv (not the dustbin) raises every pixel's probability
 against the dustbin by the same factor, which moves points across the threshold without reordering the
 pixels of a cell. Only int8 bias codes change, never a fix point, so the model is still exactly what the DPU
@@ -11,7 +13,7 @@ pairs it is evaluated on.
 """
 
 from dataclasses import dataclass
-from typing import Callable, List, Sequence
+from typing import Callable, Dict, Sequence
 
 import numpy as np
 
@@ -24,10 +26,10 @@ PIXEL_CLASSES = CELL * CELL  # the detector head's 65 outputs: 64 pixels of a ce
 
 @dataclass
 class CountCalibration:
-    """The codes added and the mean point counts they gave (one entry per tried count, from 0)."""
+    """The codes added (negative: taken away) and the mean point count each tried number of codes gave."""
 
     codes: int
-    points: List[float]
+    points: Dict[int, float]
     fp32_points: float
 
 
@@ -68,16 +70,28 @@ def shift_detector_bias(model, codes: int):
 def calibrate_point_count(
     model, count: Callable[[object], float], fp32_points: float, max_codes: int = 8
 ) -> CountCalibration:
-    """The smallest number of codes (0..``max_codes``) for which ``count(shifted model)`` (a mean point count on
-    the calibration images) reaches ``fp32_points``; QuantizationError if none does."""
-    points = []
-    for codes in range(max_codes + 1):
-        points.append(float(count(shift_detector_bias(model, codes))))
-        if points[-1] >= fp32_points:
+    """The smallest number of codes in -``max_codes``..``max_codes`` for which ``count(shifted model)`` (a mean point
+    count on the calibration images, which grows with the codes) reaches ``fp32_points``: up from 0 while the model
+    finds fewer points than FP32, down from 0 while it finds as many or more. QuantizationError if no number in
+    the range reaches the count; a model that finds more points than FP32 even at -``max_codes`` gets that.
+    """
+    points = {0: float(count(model))}
+    step = 1 if points[0] < fp32_points else -1
+    codes = 0
+    while abs(codes) < max_codes:
+        nxt = codes + step
+        points[nxt] = float(count(shift_detector_bias(model, nxt)))
+        if step > 0 and points[nxt] >= fp32_points:
+            return CountCalibration(nxt, points, float(fp32_points))
+        if step < 0 and points[nxt] < fp32_points:
             return CountCalibration(codes, points, float(fp32_points))
-    raise QuantizationError(
-        f"{max_codes} codes on the detector bias still find {points[-1]:.1f} points against FP32's {fp32_points:.1f}"
-    )
+        codes = nxt
+    if step > 0:
+        raise QuantizationError(
+            f"{max_codes} codes on the detector bias still find {points[codes]:.1f} points against FP32's "
+            f"{fp32_points:.1f}"
+        )
+    return CountCalibration(codes, points, float(fp32_points))
 
 
 def mean_points(detect: Callable[[np.ndarray], int], images: Sequence[np.ndarray]) -> float:

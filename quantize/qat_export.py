@@ -367,8 +367,8 @@ def vitis_handoff(model, out_dir: Path) -> Path:
 
 
 def raise_detector_bias(model, codes: int) -> None:
-    """Put convPb's bias on its int8 grid and add ``codes`` to its 64 pixel-class codes (the dustbin's stays), in
-    the QAT model itself, so that the QDQ model and the Vitis AI hand-off both carry the change
+    """Put convPb's bias on its int8 grid and add ``codes`` (may be negative) to its 64 pixel-class codes (the
+    dustbin's stays), in the QAT model itself, so that the QDQ model and the Vitis AI hand-off both carry the change
     (quantize/count_calibration.py says why)."""
     import torch
 
@@ -379,7 +379,7 @@ def raise_detector_bias(model, codes: int) -> None:
     codes_now = integer_codes(bias.detach().cpu().numpy(), fp, 8).astype(np.int64)
     codes_now[:PIXEL_CLASSES] += int(codes)
     if codes_now.min() < -128 or codes_now.max() > 127:
-        raise QuantizationError(f"{codes} more codes on the detector bias leave the int8 range")
+        raise QuantizationError(f"{codes:+d} codes on the detector bias leave the int8 range")
     with torch.no_grad():
         bias.copy_(torch.from_numpy(codes_now.astype(np.float32) * np.float32(2.0**-fp)))
 
@@ -487,7 +487,9 @@ def format_export(report: QatExport) -> str:
     if report.qonnx_model:
         lines.append(f"QONNX (FINN): {report.qonnx_model}")
     if report.detector_bias_codes:
-        lines.append(f"detector bias: {report.detector_bias_codes} codes added to the 64 pixel classes (--match-count)")
+        codes = report.detector_bias_codes
+        moved = f"{codes} codes added to" if codes > 0 else f"{-codes} codes taken from"
+        lines.append(f"detector bias: {moved} the 64 pixel classes (--match-count)")
     lines.append(
         f"{len(report.fix_points)} tensors at int{report.bits}; semi fix point {report.fix_points['semi']}, "
         f"desc {report.fix_points['desc']}"

@@ -566,14 +566,15 @@ def cmd_finetune(args) -> int:
 
 
 def _match_point_count(args, report, data):
-    """Export again with the fewest detector bias codes that find FP32's mean point count on the training images."""
+    """Export again with the fewest detector bias codes (negative: codes taken away) that find FP32's mean point
+    count on the training images."""
     from .quantize.count_calibration import calibrate_model_file
     from .quantize.qat_export import export_qat
 
     images = data.images if tuple(data.images.shape[1:]) == tuple(args.export_size) else None
     images = images if images is not None else _training_images(args, args.export_size).images
     result = calibrate_model_file(report.int8_model, images, weights=args.weights)
-    counts = ", ".join(f"{k}: {n:.1f}" for k, n in enumerate(result.points))
+    counts = ", ".join(f"{k}: {n:.1f}" for k, n in sorted(result.points.items()))
     print(
         f"point count on {len(images)} training images: FP32 {result.fp32_points:.1f}, INT8 by detector bias codes "
         f"added {counts}; exporting with {result.codes}"
@@ -950,7 +951,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--match-count",
         action="store_true",
-        help="export with the detector bias raised by the fewest whole codes (0-8) for which the INT8 model finds "
+        help="export with the detector bias moved by the fewest whole codes (-8 to 8) for which the INT8 model finds "
         "FP32's mean point count on the training images (exact: bias codes only; quantize/count_calibration.py)",
     )
     p.set_defaults(func=cmd_qat)

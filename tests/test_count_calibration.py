@@ -61,7 +61,7 @@ def test_the_shifted_model_raises_the_pixel_logits_on_the_dpu_grid_and_finds_mor
     assert np.all(counts[:, 1] >= counts[:, 0]) and counts[:, 1].sum() > counts[:, 0].sum()
 
 
-def test_calibration_takes_the_fewest_codes_that_reach_fp32s_count(int8_model):
+def test_calibration_takes_the_fewest_codes_that_reach_fp32s_count_up_or_down(int8_model):
     from superpoint_dpu.quantize.count_calibration import calibrate_point_count, detector_bias
 
     model = _model(int8_model)
@@ -72,7 +72,12 @@ def test_calibration_takes_the_fewest_codes_that_reach_fp32s_count(int8_model):
         return 100.0 + (int(_inits(shifted)[name][:64].astype(int).sum()) - base) / 64 * 10
 
     result = calibrate_point_count(model, count, fp32_points=125.0)
-    assert result.codes == 3 and result.points == [100.0, 110.0, 120.0, 130.0] and result.fp32_points == 125.0
-    assert calibrate_point_count(model, count, fp32_points=90.0).codes == 0
+    assert result.codes == 3 and result.points == {0: 100.0, 1: 110.0, 2: 120.0, 3: 130.0}
+    assert result.fp32_points == 125.0
+    assert calibrate_point_count(model, count, fp32_points=100.0).codes == 0
+    # a model that finds more points than FP32: codes taken away while it still finds at least FP32's count
+    lowered = calibrate_point_count(model, count, fp32_points=85.0)
+    assert lowered.codes == -1 and lowered.points == {0: 100.0, -1: 90.0, -2: 80.0}
+    assert calibrate_point_count(model, count, fp32_points=10.0, max_codes=2).codes == -2
     with pytest.raises(QuantizationError, match="2 codes on the detector bias still find 120.0 points"):
         calibrate_point_count(model, count, fp32_points=500.0, max_codes=2)

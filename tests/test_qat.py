@@ -503,7 +503,7 @@ def test_cli_labels_then_qat_then_fidelity_ready_export(tmp_path, weights_path):
     assert EmulationBackend(tmp_path / "fid" / "export" / "superpoint_qat_int8_48x64.onnx").layers
     assert main([*fidelity, "--batch", "1", "--export-size", "48x64", "--match-count"]) == 0
     card = json.loads((tmp_path / "fid" / "export" / "superpoint_qat_int8_48x64.qat.json").read_text())
-    assert 0 <= card["detector_bias_codes"] <= 8
+    assert -8 <= card["detector_bias_codes"] <= 8
 
 
 def test_photometric_views_change_the_light_not_the_geometry(images, plain_labels):
@@ -553,5 +553,9 @@ def test_export_with_detector_bias_codes_moves_the_qdq_model_and_the_vitis_hando
         return state["convs.convPb.bias"].numpy() * 2.0**fp
 
     assert np.array_equal(vitis_bias(plain), a) and np.array_equal(vitis_bias(raised), b)
+    lowered = qat_export.export_qat(checkpoint, tmp_path / "low", *SIZE, weights=weights_path, detector_bias_codes=-1)
+    assert "1 codes taken from" in qat_export.format_export(lowered)
+    c = codes(lowered)
+    assert np.array_equal(c[:64], a[:64] - 1) and c[64] == a[64] and np.array_equal(vitis_bias(lowered), c)
     with pytest.raises(qat_export.QuantizationError, match="int8 range"):
         qat_export.export_qat(checkpoint, tmp_path / "far", *SIZE, weights=weights_path, detector_bias_codes=400)
