@@ -4,12 +4,11 @@ A QAT INT8 model can follow FP32's heatmap closely and still sit a little below 
 threshold, so it finds a few per cent fewer points, and FP32 points it misses count against it in the
 keypoints-kept measure (docs/HELD_OUT.md, "The indoor validation"); another can sit above it and find more,
 less precise ones (a soup of seeds found 4.6 % more: docs/HELD_OUT.md, "A soup of three seeds"). Adding the same
-number of bias codes to
-the 64 pixel classes of the detector head's last conv (not the dustbin) raises every pixel's probability
-against the dustbin by the same factor, which moves points across the threshold without reordering the
-pixels of a cell. Only int8 bias codes change, never a fix point, so the model is still exactly what the DPU
-computes. The number of codes is chosen on images the model was trained or calibrated on, never on the
-pairs it is evaluated on.
+number of bias codes to the 64 pixel classes of the detector head's last conv (not the dustbin), or taking it away,
+moves every pixel's probability against the dustbin by the same factor, which moves points across the threshold
+without reordering the pixels of a cell. Only int8 bias codes change, never a fix point, so the model is still
+exactly what the DPU computes. The number of codes is chosen on images the model was trained or calibrated on,
+never on the pairs it is evaluated on.
 """
 
 from dataclasses import dataclass

@@ -366,7 +366,7 @@ def vitis_handoff(model, out_dir: Path) -> Path:
     return out_dir
 
 
-def raise_detector_bias(model, codes: int) -> None:
+def add_detector_bias_codes(model, codes: int) -> None:
     """Put convPb's bias on its int8 grid and add ``codes`` (may be negative) to its 64 pixel-class codes (the
     dustbin's stays), in the QAT model itself, so that the QDQ model and the Vitis AI hand-off both carry the change
     (quantize/count_calibration.py says why)."""
@@ -419,7 +419,7 @@ def export_qat(
     detector_bias_codes: int = 0,
 ) -> QatExport:
     """Write (a) QDQ ONNX + FP32 reference, (b) the Vitis AI hand-off, (c) QONNX (low-bit by default); with
-    ``detector_bias_codes`` the detector bias raised by that many codes first (``raise_detector_bias``)."""
+    ``detector_bias_codes`` the detector bias moved by that many codes first (``add_detector_bias_codes``)."""
     import os
     import tempfile
 
@@ -431,7 +431,7 @@ def export_qat(
     model, payload = load_qat_model(checkpoint)
     model = model.cpu().eval()
     if detector_bias_codes:
-        raise_detector_bias(model, detector_bias_codes)
+        add_detector_bias_codes(model, detector_bias_codes)
     for row in shift_report(model) if model.spec.dpu else []:
         low, high = shift_bias_range(row["shift_cut"])
         if not (SHIFT_CUT_RANGE[0] <= row["shift_cut"] <= SHIFT_CUT_RANGE[1] and low <= row["shift_bias"] <= high):
