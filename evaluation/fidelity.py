@@ -3,7 +3,8 @@
 * per output tensor: SQNR (dB) and the max error in quantisation steps of the INT8 output; the SQNR again as the
   post-processing reads the output (``semi`` as the softmax's heatmap, ``desc`` normalised per cell; a QAT model is
   free to shift a cell's logits or scale its descriptor), and the share of cells where FP32's values leave the output
-  grid's range (the border cells of ``desc``, whose outliers alone decide its raw SQNR);
+  grid's range (in ``desc`` mostly single large values; its right-hand corner cells, whose outliers alone decide
+  its raw SQNR, among them);
 * keypoints: fraction of INT8 keypoints within 1 / 3 px of an FP32 keypoint, and the reverse;
 * descriptors: cosine between FP32 and INT8 descriptors sampled at the FP32 keypoints;
 * homography pairs: matches, matching precision @1/@3 px and homography correctness @3 px
