@@ -30,7 +30,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from ..core.contract import PLACEMENTS
+from ..core.contract import DEFAULT_THRESHOLD, PLACEMENTS
 from ..core.errors import ModelError, SuperPointDpuError
 from ..core.tensors import dequantize
 from ..quantize.sensitivity import sqnr_db
@@ -39,6 +39,7 @@ from ..runtime.descriptors import sample_descriptors
 from ..runtime.emulation import EmulationBackend
 from ..runtime.pipeline import BackendRun, Features, SuperPoint
 from ..runtime.preprocess import float_input, preprocess, quantize_input
+from ..runtime.softmax import cell_probabilities
 from .detector_metrics import matching_metrics
 from .hpatches import grey_level_noise
 from .paired import PairedDifference, compare, format_differences, mean_interval
@@ -70,13 +71,12 @@ class FidelityReport:
 
 
 def _as_read(role: str, values: np.ndarray) -> np.ndarray:
-    """An output as the post-processing reads it, NHWC: ``semi`` as the heatmap (each cell's softmax, its 64 pixel
-    classes), ``desc`` L2-normalised per cell. Neither sees a shift of a cell's logits or the length of its
+    """An output as the post-processing reads it: ``semi`` as the heatmap (the pipeline's softmax of each cell, its 64
+    pixel classes), ``desc`` (NHWC) L2-normalised per cell. Neither sees a shift of a cell's logits or the length of its
     descriptor, which a QAT model is free to change, nor a clipped dustbin logit of a flat cell."""
-    values = values.astype(np.float64)
     if role == "semi":
-        e = np.exp(values - values.max(-1, keepdims=True))
-        return (e / e.sum(-1, keepdims=True))[..., :-1]
+        return cell_probabilities(values.reshape(-1, values.shape[-1]), None, DEFAULT_THRESHOLD, sparse=False)[1]
+    values = values.astype(np.float64)
     return values / np.maximum(np.linalg.norm(values, axis=-1, keepdims=True), 1e-30)
 
 

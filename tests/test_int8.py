@@ -370,7 +370,7 @@ def test_the_outputs_sqnr_as_read_ignores_what_the_post_processing_ignores():
     for role in ("semi", "desc"):
         raw, _, as_read, _ = errors[role]
         assert raw < 10 and as_read > raw + 10
-    assert errors["semi"][2] > 200 and errors["semi"][3] == 0.0  # equal up to float64 rounding
+    assert errors["semi"][2] > 100 and errors["semi"][3] == 0.0  # equal up to the float32 softmax's rounding
     assert errors["desc"][3] == pytest.approx(1 / 48)
     summary = _tensor_summary([errors], int8)
     line = _format_tensor("desc", summary["desc"])
