@@ -23,8 +23,9 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 from ..core.fixed_point import SHIFT_CUT_RANGE, float2fix, shift_bias_range
+from ..core.onnx_graph import graph_index
 from .outliers import _fp32_name
-from .ptq import QuantizationError, graph_index
+from .ptq import QuantizationError
 
 
 def _fp(values, name: str) -> int:

@@ -16,7 +16,8 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 
 from ..core.fixed_point import SHIFT_CUT_RANGE, mse_fix_point, squared_error
-from .ptq import QuantizationError, _values, graph_index
+from ..core.onnx_graph import constant_values, graph_index
+from .ptq import QuantizationError
 
 
 def _scale_inits(model) -> Dict[str, List[str]]:
@@ -34,7 +35,7 @@ def _scale_inits(model) -> Dict[str, List[str]]:
 
 
 def fix_points(model) -> Dict[str, int]:
-    values = _values(model)
+    values = constant_values(model)
     return {t: int(round(-math.log2(float(values[s[0]].reshape(()))))) for t, s in _scale_inits(model).items()}
 
 

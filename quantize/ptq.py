@@ -22,6 +22,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ..core.errors import SuperPointDpuError, require
+from ..core.onnx_graph import graph_index
 from .calibration import CalibrationReader, CalibrationSet
 
 # amd-quark's Percentile calibration yields float (not power-of-two) bias scales: not offered.
@@ -222,28 +223,6 @@ def quantize_onnx(
 def report_path(model_path) -> Path:
     model_path = Path(model_path)
     return model_path.with_name(model_path.stem + ".quant.json")
-
-
-def _values(model) -> Dict[str, np.ndarray]:
-    from onnx import numpy_helper
-
-    values = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
-    for node in model.graph.node:
-        if node.op_type == "Constant":
-            for attr in node.attribute:
-                if attr.name == "value":
-                    values[node.output[0]] = numpy_helper.to_array(attr.t)
-    return values
-
-
-def graph_index(model):
-    """(constant values, producer of each tensor, consumers of each tensor) of an ONNX graph."""
-    producers = {o: n for n in model.graph.node for o in n.output}
-    consumers: Dict[str, list] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    return _values(model), producers, consumers
 
 
 def _fix_point(node, values) -> int:

@@ -19,7 +19,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.fixed_point import fix2float, float2fix
-from .ptq import _QUANTIZED, QuantizationError, QuantizedTensor, graph_index
+from ..core.onnx_graph import graph_index
+from .ptq import _QUANTIZED, QuantizationError, QuantizedTensor
 
 
 @dataclass

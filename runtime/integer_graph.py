@@ -31,6 +31,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from ..core.errors import ModelError
+from ..core.onnx_graph import graph_index
 
 FAST_SHIFTS = range(0, 15)  # shift_cut values whose QLinearConv requantisation is exact (see the module docstring)
 RELU_ZERO, SIGNED_ZERO = 0, 128
@@ -70,18 +71,7 @@ class _Graph:
     """Read-only views of a QDQ graph: values of initializers and constants, producers and consumers."""
 
     def __init__(self, model):
-        from onnx import numpy_helper
-
-        graph = model.graph
-        self.values = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
-        for node in graph.node:
-            if node.op_type == "Constant" and node.attribute:
-                self.values[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
-        self.producer = {o: n for n in graph.node for o in n.output}
-        self.consumers: Dict[str, list] = {}
-        for node in graph.node:
-            for name in node.input:
-                self.consumers.setdefault(name, []).append(node)
+        self.values, self.producer, self.consumers = graph_index(model)
 
     def only_consumer(self, name: str, op_type: str):
         users = self.consumers.get(name, [])
