@@ -79,6 +79,22 @@ def mse_fix_point(
     return best
 
 
+def unclipped_fix_point(values: np.ndarray, bits: int = 8, signed: bool = True, mode: str = "STD_ROUND") -> int:
+    """The finest power-of-two fix point at which no value's rounded code leaves the ``bits``-wide range (an
+    all-zero tensor: 0). The bound ``QatConfig.bias_fix_points="unclipped"`` holds each bias's fix point to."""
+    lo, hi = int_range(bits, signed)
+    v = np.asarray(values, np.float64)
+    top = float(np.abs(v).max()) if v.size else 0.0
+    if top == 0.0:
+        return 0
+    fp = int(np.floor(np.log2(hi / top))) + 1
+    while True:
+        codes = round_fixed(v * 2.0**fp, mode)
+        if codes.min() >= lo and codes.max() <= hi:
+            return fp
+        fp -= 1
+
+
 def float2fix(x: np.ndarray, fix_point: int, bit_width: int = 8, mode: str = "DPU_ROUND") -> np.ndarray:
     """Signed fixed point of ``x``: clamp(round(x * 2**fp)) to bit_width bits, as int8 (or int16/32)."""
     lo, hi = int_range(bit_width)

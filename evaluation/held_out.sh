@@ -436,4 +436,35 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
     $B eval compare "$V/val_indoor_qat350c.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
         --metrics prec@3 H@3 AUC@3 AUC@10 matches
   done
+
+  # 16. clip-free bias fix points (docs/HELD_OUT.md, "Clip-free bias fix points"; rule v2 registered before its
+  # result): the shipped recipe, seed 0, with --bias-fix-points unclipped (qatu0), on the validation against FP32 and
+  # the shipped model; then, adopted by the rule, scored once on every held-out set beside the shipped model's runs
+  # shellcheck disable=SC2086
+  [ -f "$P/qatu0/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
+      "$S/images" --out "$P/qatu0" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
+      --match-count --bias-fix-points unclipped
+  CAND[qatu0]="$P/qatu0/export/superpoint_qat_int8_480x640.onnx"
+  for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" qatu0; done
+  [ -f "$V/fid_indoor_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
+      --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_qatu0.json"
+  [ -f "$V/fid_kitti_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
+      --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_qatu0.json"
+  $B eval compare "$V/val_indoor_fp32.json" "$V/val_indoor_qatu0.json" --a "onnx ps" --b "int8 ps" \
+      --metrics prec@3 H@3 AUC@3 AUC@10 matches
+  $B eval compare "$V/val_indoor_qat350c.json" "$V/val_indoor_qatu0.json" --a "int8 ps" --b "int8 ps" \
+      --metrics prec@3 H@3 AUC@3 AUC@10 matches
+  for set in $XSETS; do int8_run "$X" "$set" "$X/pairs/$set" qatu0; done
+  for set in real outdoor_v; do int8_run "$Y" "$set" "${YSETS[$set]}" qatu0; done
+  for r in real outdoor indoor; do
+    [ -f "$Y/fid_${r}_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
+        --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_qatu0.json"
+  done
+  if [ -n "${SUPERGLUE:-}" ]; then
+    [ -f "$X/fid_indoor_x_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
+        --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_qatu0.json"
+  fi
+  for folder in "$X" "$Y"; do
+    $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_u.md"
+  done
 fi

@@ -10,3 +10,6 @@ OBJECTIVES = ("fidelity", "labels")
 # ``student``); with fp16 a GradScaler keeps the small gradients from underflowing (qat.training.grad_scaler).
 AMP_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}  # torch dtype names
 AMP_MODES = ("off",) + tuple(AMP_DTYPES)
+# How QAT holds the bias fix points: "trained" like every other fix point; "unclipped" trained, but never finer than
+# the finest that clips none of the bias's values (quantize/qat/model.py ``unclip_biases``).
+BIAS_FIX_POINTS = ("trained", "unclipped")

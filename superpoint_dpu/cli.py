@@ -607,6 +607,7 @@ def cmd_qat(args) -> int:
         objective=args.objective,
         distill=args.distill,
         count_weight=args.count_weight,
+        bias_fix_points=args.bias_fix_points,
         photometric=args.photometric,
         seed=args.seed,
         device=args.device,
@@ -738,7 +739,7 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .quantize.training_options import AMP_MODES, LR_SCHEDULES  # no torch: the board parses too
+    from .quantize.training_options import AMP_MODES, BIAS_FIX_POINTS, LR_SCHEDULES  # no torch: the board parses too
 
     parser = argparse.ArgumentParser(
         prog="superpoint-dpu", description="SuperPoint for the KV260 DPU, and its PC emulation"
@@ -926,6 +927,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="fidelity objective: weight of the per-image point-count term (default 0)",
+    )
+    p.add_argument(
+        "--bias-fix-points",
+        choices=BIAS_FIX_POINTS,
+        default="trained",
+        help="trained (default): each bias's fix point trains like the others, and may clip; unclipped: never "
+        "finer than the finest that clips none of the bias's values",
     )
     p.add_argument(
         "--photometric",

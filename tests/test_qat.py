@@ -15,7 +15,7 @@ pytest.importorskip("brevitas")
 pytest.importorskip("onnxruntime")
 
 from superpoint_dpu.core.errors import ConfigError, WeightsError  # noqa: E402
-from superpoint_dpu.core.fixed_point import float2fix  # noqa: E402
+from superpoint_dpu.core.fixed_point import float2fix, unclipped_fix_point  # noqa: E402
 from superpoint_dpu.quantize import qat, qat_export  # noqa: E402
 from superpoint_dpu.quantize.calibration import CalibrationError  # noqa: E402
 from superpoint_dpu.quantize.labels import (  # noqa: E402
@@ -360,6 +360,40 @@ def test_shift_limits_are_enforced(float_model, images):
     assert any("conv2a.weight" in m for m in moved) and any("conv3a.bias" in m for m in moved)
     rows = {r["conv"]: r for r in qat.shift_report(model)}
     assert rows["conv2a"]["shift_cut"] == 16 and rows["conv3a"]["shift_bias"] == 15
+
+
+def _clips(values: np.ndarray, fix_point: int) -> bool:
+    codes = np.sign(values) * np.floor(np.abs(values) * 2.0**fix_point + 0.5)  # STD_ROUND, as the bias quantiser
+    return bool(codes.min() < -128 or codes.max() > 127)
+
+
+def test_unclipped_bias_fix_points_are_the_finest_that_clip_nothing(float_model, images, tmp_path, weights_path):
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:1])
+    biases = [link[1] for link in qat.model.conv_links(model.affine_names)]
+    for bias in biases:
+        model.set_fix_point(bias, 14)  # finer than any of them holds unclipped
+    moved = qat.unclip_biases(model)
+    assert len(moved) == len(biases) and all("(unclipped)" in m for m in moved)
+    fps = model.fix_points()
+    for bias in biases:
+        values = model.bias_values(bias).detach().double().numpy()
+        assert not _clips(values, fps[bias]) and _clips(values, fps[bias] + 1), bias
+        assert unclipped_fix_point(values) == fps[bias]
+    assert qat.unclip_biases(model) == []  # coarser than the bound is left alone
+    assert unclipped_fix_point(np.array([-0.25])) == 9 and unclipped_fix_point(np.array([0.25])) == 8
+    assert unclipped_fix_point(np.zeros(3)) == 0
+    config = qat.QatConfig(steps=1, batch=1, size=SIZE, calibration_images=1, objective="fidelity")
+    config.bias_fix_points = "unclipped"
+    result = qat.train(images.images, None, tmp_path, config, weights=weights_path, progress=False)
+    trained, _ = qat.load_qat_model(result.checkpoint)
+    for bias in biases:
+        values = trained.bias_values(bias).detach().double().numpy()
+        assert result.fix_points[bias] <= unclipped_fix_point(values), bias
+    moves = ["a.bias: fix point 9 -> 8 (unclipped)", "b.weight: fix point 3 -> 2 (shift_cut 17)"]
+    text = qat.format_result(qat.QatResult("c.pt", 1, 0.0, [], {}, moves))
+    assert "bias held unclipped: a.bias" in text and "DPU shift limit: b.weight" in text
+    with pytest.raises(ConfigError, match="bias_fix_points must be one of"):
+        qat.QatConfig(bias_fix_points="frozen")
 
 
 def test_low_bit_variant_exports_qdq_and_qonnx(float_model, images, tmp_path, weights_path):

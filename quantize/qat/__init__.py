@@ -6,7 +6,8 @@ zero), activations and the input DPU_ROUND (floor(x + 0.5)); bias is int8 with i
 each tensor is a Brevitas parameter (rounded with a straight-through estimator), initialised by an MSE search on
 real images and trained with the weights; after every step the DPU compiler's shift limits (core/fixed_point.py,
 as amd-quark's AdjustShiftCut/AdjustShiftBias) are enforced, so what trains is what the DPU runs and what
-quantize/qat_export.py writes.
+quantize/qat_export.py writes. With ``bias_fix_points="unclipped"`` each bias's fix point is first held at or below
+the finest that clips none of its values (``unclip_biases``).
 
 Bit widths are set per layer group (``bits.parse_bits``): "8" is the DPU model; "4", "3" and "4-2-4" (4 bits in
 conv1a and in the last convs of both heads, 2 elsewhere) are the paper's low-bit variants, for FINN-style targets
@@ -30,7 +31,7 @@ from .checkpoints import CHECKPOINT_KIND, load_qat_model, read_checkpoint, save_
 from .config import QatConfig, QatResult
 from .init import qat_from_float
 from .losses import make_batch, qat_losses
-from .model import build_qat_model, shift_report
+from .model import build_qat_model, shift_report, unclip_biases
 from .model_layout import ALL_CONVS, HEAD_OUTPUT
 from .training import format_result, lr_factor, train
 
@@ -50,6 +51,7 @@ __all__ = [
     "qat_losses",
     "build_qat_model",
     "shift_report",
+    "unclip_biases",
     "ALL_CONVS",
     "HEAD_OUTPUT",
     "format_result",

@@ -4,10 +4,10 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 from ...core.errors import ConfigError
-from ..training_options import AMP_DTYPES, AMP_MODES, LR_SCHEDULES, OBJECTIVES
+from ..training_options import AMP_DTYPES, AMP_MODES, BIAS_FIX_POINTS, LR_SCHEDULES, OBJECTIVES
 from .bits import parse_bits
 
-__all__ = ["AMP_DTYPES", "AMP_MODES", "LR_SCHEDULES", "OBJECTIVES", "QatConfig", "QatResult"]
+__all__ = ["AMP_DTYPES", "AMP_MODES", "BIAS_FIX_POINTS", "LR_SCHEDULES", "OBJECTIVES", "QatConfig", "QatResult"]
 
 
 @dataclass
@@ -28,6 +28,7 @@ class QatConfig:
     heatmap_weight: float = 1.0  # "fidelity" only: weight of the log-heatmap term around the threshold
     count_weight: float = 0.0  # "fidelity" only: weight of the per-image point-count term
     descriptor_weight: float = 1.0
+    bias_fix_points: str = "trained"  # or "unclipped": never finer than the finest that clips none of its values
     photometric: bool = False  # each view photometrically changed as in SuperPoint's training (qat/photometric.py)
     positive_margin: float = 1.0
     negative_margin: float = 0.2
@@ -54,6 +55,10 @@ class QatConfig:
             raise ConfigError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.bias_fix_points not in BIAS_FIX_POINTS:
+            raise ConfigError(
+                f"bias_fix_points must be one of {', '.join(BIAS_FIX_POINTS)}, got {self.bias_fix_points!r}"
+            )
         if self.objective not in OBJECTIVES:
             raise ConfigError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.device not in ("cpu", "cuda"):
@@ -69,4 +74,4 @@ class QatResult:
     seconds: float
     losses: List[Dict[str, float]]
     fix_points: Dict[str, int]
-    shift_moves: List[str]
+    shift_moves: List[str]  # fix points moved into the DPU's shift limits, or to hold a bias unclipped

@@ -2,7 +2,7 @@
 
 from typing import Dict, List, Sequence, Tuple
 
-from ...core.fixed_point import SHIFT_CUT_RANGE, shift_bias_range
+from ...core.fixed_point import SHIFT_CUT_RANGE, shift_bias_range, unclipped_fix_point
 from .bits import BitSpec
 from .model_layout import ALL_CONVS, BACKBONE, HEAD_OUTPUT, HEADS, POOL_AFTER
 from .quantizers import _brevitas
@@ -141,6 +141,11 @@ def build_qat_model(shapes: Dict[str, List[int]], affines: Sequence[str], spec: 
         def fix_point_parameters(self):
             return [_module_of(self, t).fix_point for t in tensor_names(self.affine_names)]
 
+        def bias_values(self, tensor: str):
+            """The float values of the bias ``tensor`` ("conv1a.bias", "conv1a.affine.bias")."""
+            conv, rest = tensor.split(".", 1)
+            return (self.affines if rest.startswith("affine.") else self.convs)[conv].bias
+
         def enforce_dpu_limits(self) -> List[str]:
             """Move weight/bias fix points into the DPU's shift limits (INT8 only); return what moved."""
             if not self.spec.dpu:
@@ -169,6 +174,20 @@ def enforce_shift_limits(model) -> List[str]:
             moved.append(f"{bias}: fix point {fps[bias]} -> {new} (shift_bias {shift_bias})")
             fps[bias] = new
             model.set_fix_point(bias, new)
+    return moved
+
+
+def unclip_biases(model) -> List[str]:
+    """Hold every bias's fix point at or below the finest one that clips none of its current values
+    (``QatConfig.bias_fix_points="unclipped"``), in place; return what moved. Run before ``enforce_dpu_limits``:
+    the DPU's shift limits win where the two disagree."""
+    fps = model.fix_points()
+    moved = []
+    for _, bias, _, _ in conv_links(model.affine_names):
+        bound = unclipped_fix_point(model.bias_values(bias).detach().double().cpu().numpy(), 8, True, "STD_ROUND")
+        if fps[bias] > bound:
+            moved.append(f"{bias}: fix point {fps[bias]} -> {bound} (unclipped)")
+            model.set_fix_point(bias, bound)
     return moved
 
 

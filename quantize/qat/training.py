@@ -16,6 +16,7 @@ from .checkpoints import _same_run, load_qat_model, read_checkpoint, save_checkp
 from .config import QatConfig, QatResult
 from .init import qat_from_float
 from .losses import make_batch, qat_losses
+from .model import unclip_biases
 
 
 def lr_factor(config: QatConfig, step: int) -> float:
@@ -137,6 +138,8 @@ def train(
         model = qat_from_float(float_form, spec, calib)
         payload = None
     model = model.to(device).train()
+    if config.bias_fix_points == "unclipped":
+        moves += unclip_biases(model) + model.enforce_dpu_limits()
     net = model
     if ranks.distributed:
         from torch.nn.parallel import DistributedDataParallel
@@ -163,6 +166,8 @@ def train(
         optimizer.zero_grad()
         factor = _set_lr(optimizer, config, step)
         backward_step(terms["total"], optimizer, scaler)
+        if config.bias_fix_points == "unclipped":
+            moves += unclip_biases(model)
         moves += model.enforce_dpu_limits()
         distributed.check_in_sync(model, ranks)
         row = {k: float(distributed.mean_over_ranks(v.detach(), ranks)) for k, v in terms.items()}
@@ -204,5 +209,6 @@ def format_result(result: QatResult) -> str:
         f"{len(result.fix_points)} quantised tensors; fix points of the outputs: semi "
         f"{result.fix_points.get('semi')}, desc {result.fix_points.get('desc')}"
     )
-    lines += [f"DPU shift limit: {m}" for m in sorted(set(result.shift_moves))[:10]]
+    for m in sorted(set(result.shift_moves))[:10]:
+        lines.append(f"{'bias held unclipped' if m.endswith('(unclipped)') else 'DPU shift limit'}: {m}")
     return "\n".join(lines)
