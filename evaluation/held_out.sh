@@ -467,4 +467,17 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
   for folder in "$X" "$Y"; do
     $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_u.md"
   done
+  # the same at --seed 1 (qatu1; validation only, information), paired with qats1c, seed 1 of the shipped recipe
+  # shellcheck disable=SC2086
+  [ -f "$P/qatu1/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
+      "$S/images" --out "$P/qatu1" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
+      --match-count --bias-fix-points unclipped --seed 1
+  CAND[qatu1]="$P/qatu1/export/superpoint_qat_int8_480x640.onnx"
+  for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" qatu1; done
+  [ -f "$V/fid_indoor_qatu1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu1]}" \
+      --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_qatu1.json"
+  [ -f "$V/fid_kitti_qatu1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu1]}" \
+      --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_qatu1.json"
+  $B eval compare "$V/val_indoor_qats1c.json" "$V/val_indoor_qatu1.json" --a "int8 ps" --b "int8 ps" \
+      --metrics prec@3 H@3 AUC@3 AUC@10 matches
 fi
