@@ -440,20 +440,24 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
   # 16. clip-free bias fix points (docs/HELD_OUT.md, "Clip-free bias fix points"; rule v2 registered before its
   # result): the shipped recipe, seed 0, with --bias-fix-points unclipped (qatu0), on the validation against FP32 and
   # the shipped model; then, adopted by the rule, scored once on every held-out set beside the shipped model's runs
-  # shellcheck disable=SC2086
-  [ -f "$P/qatu0/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
-      "$S/images" --out "$P/qatu0" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
-      --match-count --bias-fix-points unclipped
-  CAND[qatu0]="$P/qatu0/export/superpoint_qat_int8_480x640.onnx"
-  for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" qatu0; done
-  [ -f "$V/fid_indoor_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
-      --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_qatu0.json"
-  [ -f "$V/fid_kitti_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
-      --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_qatu0.json"
-  $B eval compare "$V/val_indoor_fp32.json" "$V/val_indoor_qatu0.json" --a "onnx ps" --b "int8 ps" \
-      --metrics prec@3 H@3 AUC@3 AUC@10 matches
-  $B eval compare "$V/val_indoor_qat350c.json" "$V/val_indoor_qatu0.json" --a "int8 ps" --b "int8 ps" \
-      --metrics prec@3 H@3 AUC@3 AUC@10 matches
+  # then the same at --seed 1 (qatu1; validation only, information), paired with qats1c, seed 1 of the shipped recipe
+  for run in qatu0:0:qat350c qatu1:1:qats1c; do
+    IFS=: read -r name seed ref <<< "$run"
+    # shellcheck disable=SC2086
+    [ -f "$P/$name/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude \
+        "$S/homography" "$S/images" --out "$P/$name" --weights optical --bits 8 --objective fidelity \
+        --image-size 480x640 --steps 350 --match-count --bias-fix-points unclipped --seed "$seed"
+    CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"
+    for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" "$name"; done
+    [ -f "$V/fid_indoor_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+        --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_${name}.json"
+    [ -f "$V/fid_kitti_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+        --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_${name}.json"
+    $B eval compare "$V/val_indoor_fp32.json" "$V/val_indoor_${name}.json" --a "onnx ps" --b "int8 ps" \
+        --metrics prec@3 H@3 AUC@3 AUC@10 matches
+    $B eval compare "$V/val_indoor_${ref}.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
+        --metrics prec@3 H@3 AUC@3 AUC@10 matches
+  done
   for set in $XSETS; do int8_run "$X" "$set" "$X/pairs/$set" qatu0; done
   for set in real outdoor_v; do int8_run "$Y" "$set" "${YSETS[$set]}" qatu0; done
   for r in real outdoor indoor; do
@@ -467,17 +471,4 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
   for folder in "$X" "$Y"; do
     $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_u.md"
   done
-  # the same at --seed 1 (qatu1; validation only, information), paired with qats1c, seed 1 of the shipped recipe
-  # shellcheck disable=SC2086
-  [ -f "$P/qatu1/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude "$S/homography" \
-      "$S/images" --out "$P/qatu1" --weights optical --bits 8 --objective fidelity --image-size 480x640 --steps 350 \
-      --match-count --bias-fix-points unclipped --seed 1
-  CAND[qatu1]="$P/qatu1/export/superpoint_qat_int8_480x640.onnx"
-  for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" qatu1; done
-  [ -f "$V/fid_indoor_qatu1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu1]}" \
-      --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_qatu1.json"
-  [ -f "$V/fid_kitti_qatu1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu1]}" \
-      --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_qatu1.json"
-  $B eval compare "$V/val_indoor_qats1c.json" "$V/val_indoor_qatu1.json" --a "int8 ps" --b "int8 ps" \
-      --metrics prec@3 H@3 AUC@3 AUC@10 matches
 fi
