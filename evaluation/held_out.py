@@ -59,6 +59,7 @@ LABELS = {
     "qats3c700": "qats3c resumed to 700 steps, --match-count",
     "qatu0": "the qat350c recipe with --bias-fix-points unclipped (detector bias +1 code)",
     "qatu1": "qatu0's recipe at --seed 1",
+    "qatm0": "the qat350c recipe with --matching-weight 1 (detector bias +1 code)",
     "adaopt": "PTQ + AdaRound from `optical`",
     "noise0": "FP32 (`optical`), every pixel moved by -1/0/+1 grey level (seed 0)",
     "in7": "FP32 (`optical`) on the int8 input grid at fix point 7",

@@ -439,14 +439,17 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
 
   # 16. clip-free bias fix points (docs/HELD_OUT.md, "Clip-free bias fix points"; rule v2 registered before its
   # result): the shipped recipe, seed 0, with --bias-fix-points unclipped (qatu0), on the validation against FP32 and
-  # the shipped model; then, adopted by the rule, scored once on every held-out set beside the shipped model's runs
+  # the shipped model; then, adopted by the rule, scored once on every held-out set beside the shipped model's runs;
   # then the same at --seed 1 (qatu1; validation only, information), paired with qats1c, seed 1 of the shipped recipe
-  for run in qatu0:0:qat350c qatu1:1:qats1c; do
-    IFS=: read -r name seed ref <<< "$run"
+  # 17. the descriptor neighbour-distribution term (docs/HELD_OUT.md, "Descriptor neighbour distributions"; rule v3
+  # registered before its result): the shipped recipe, seed 0, with --matching-weight 1 (qatm0), the same way
+  for run in qatu0:0:qat350c:--bias-fix-points=unclipped qatu1:1:qats1c:--bias-fix-points=unclipped \
+      qatm0:0:qat350c:--matching-weight=1; do
+    IFS=: read -r name seed ref flag <<< "$run"
     # shellcheck disable=SC2086
     [ -f "$P/$name/export/superpoint_qat_int8_480x640.onnx" ] || timed $B qat --images $OPEN --exclude \
         "$S/homography" "$S/images" --out "$P/$name" --weights optical --bits 8 --objective fidelity \
-        --image-size 480x640 --steps 350 --match-count --bias-fix-points unclipped --seed "$seed"
+        --image-size 480x640 --steps 350 --match-count "$flag" --seed "$seed"
     CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"
     for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" "$name"; done
     [ -f "$V/fid_indoor_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
@@ -457,18 +460,21 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
         --metrics prec@3 H@3 AUC@3 AUC@10 matches
     $B eval compare "$V/val_indoor_${ref}.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
         --metrics prec@3 H@3 AUC@3 AUC@10 matches
+    $B eval compare "$V/kitti_v_fp32.json" "$V/kitti_v_${name}.json" --a "onnx ps" --b "int8 ps" --metrics H@3 AUC@3
   done
-  for set in $XSETS; do int8_run "$X" "$set" "$X/pairs/$set" qatu0; done
-  for set in real outdoor_v; do int8_run "$Y" "$set" "${YSETS[$set]}" qatu0; done
-  for r in real outdoor indoor; do
-    [ -f "$Y/fid_${r}_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
-        --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_qatu0.json"
+  for name in qatu0 qatm0; do
+    for set in $XSETS; do int8_run "$X" "$set" "$X/pairs/$set" "$name"; done
+    for set in real outdoor_v; do int8_run "$Y" "$set" "${YSETS[$set]}" "$name"; done
+    for r in real outdoor indoor; do
+      [ -f "$Y/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
+          --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_${name}.json"
+    done
+    if [ -n "${SUPERGLUE:-}" ]; then
+      [ -f "$X/fid_indoor_x_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" \
+          --int8 "${CAND[$name]}" --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_${name}.json"
+    fi
   done
-  if [ -n "${SUPERGLUE:-}" ]; then
-    [ -f "$X/fid_indoor_x_qatu0.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[qatu0]}" \
-        --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_qatu0.json"
-  fi
   for folder in "$X" "$Y"; do
-    $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_u.md"
+    $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_m.md"
   done
 fi

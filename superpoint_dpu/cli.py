@@ -607,6 +607,7 @@ def cmd_qat(args) -> int:
         objective=args.objective,
         distill=args.distill,
         count_weight=args.count_weight,
+        matching_weight=args.matching_weight,
         bias_fix_points=args.bias_fix_points,
         photometric=args.photometric,
         seed=args.seed,
@@ -927,6 +928,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="fidelity objective: weight of the per-image point-count term (default 0)",
+    )
+    p.add_argument(
+        "--matching-weight",
+        type=float,
+        default=0.0,
+        help="fidelity objective: weight of the KL between FP32's and the model's descriptor neighbour distributions "
+        "of the point cells across the image and its warp (default 0)",
     )
     p.add_argument(
         "--bias-fix-points",

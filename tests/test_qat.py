@@ -237,6 +237,36 @@ def test_point_count_term_sees_a_shift_of_the_response_level_and_pushes_it_back(
     assert float(qat.losses.point_count(bigger, teacher)) > float(loss)
 
 
+def test_matching_term_reads_the_point_cells_neighbour_distributions(float_model, images):
+    """Zero for the teacher's own descriptors and any rescaling of them; a cell of the view without points moves
+    nothing unless the other view's point cells can match it; training with it reduces it."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    desc_t = torch.randn(2, 8, 3, 4, generator=g)
+    semi_t = torch.full((2, 65, 3, 4), -10.0)
+    semi_t[:, 64] = 5.0
+    semi_t[0, 7, 1, 2] = 2.0  # the only point cell: view 0, cell (1, 2)
+    matching = qat.losses.matching_fidelity
+    assert float(matching(desc_t.clone(), semi_t, desc_t)) == 0.0
+    assert float(matching(3.0 * desc_t, semi_t, desc_t)) < 1e-6
+    other_cell = desc_t.clone()
+    other_cell[0, :, 0, 0] = torch.randn(8, generator=g)  # view 0, not a point cell; view 1 has none
+    assert float(matching(other_cell, semi_t, desc_t)) == 0.0
+    candidate = desc_t.clone()
+    candidate[1, :, 0, 0] = desc_t[0, :, 1, 2]  # view 1 gets a copy of the point cell: its nearest neighbour moves
+    assert float(matching(candidate, semi_t, desc_t)) > 0.1
+
+    model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:2])
+    config = qat.QatConfig(size=SIZE, fix_point_lr=0.0, objective="fidelity", matching_weight=1.0)
+    batch = qat.make_batch(images.images, None, [0, 1], np.random.default_rng(0), AdaptationConfig(**config.warp))
+    losses, names = _steps_on_one_batch(model, float_model, batch, config)
+    assert names == {"kl", "cosine", "heatmap", "matching", "total"}
+    assert losses[-1] < 0.8 * losses[0], losses
+    with pytest.raises(ConfigError, match="matching weights must be >= 0"):
+        qat.QatConfig(matching_weight=-1.0)
+
+
 def test_crops_keep_the_cell_grid_and_shift_the_labels(images, plain_labels):
     """A 32x32 crop of a 48x64 image sits at a multiple of 8 and its targets are the label points inside it."""
     warp = AdaptationConfig(scale=0.0, rotation_deg=0.0, perspective=0.0, translation=0.0)  # H = identity
@@ -367,7 +397,9 @@ def _clips(values: np.ndarray, fix_point: int) -> bool:
     return bool(codes.min() < -128 or codes.max() > 127)
 
 
-def test_unclipped_bias_fix_points_are_the_finest_that_clip_nothing(float_model, images, tmp_path, weights_path):
+def test_unclipped_bias_fix_points_are_the_finest_that_clip_nothing(
+    float_model, images, tmp_path, weights_path, monkeypatch
+):
     model = qat.qat_from_float(float_model, qat.parse_bits("8"), images.images[:1])
     biases = [link[1] for link in qat.model.conv_links(model.affine_names)]
     for bias in biases:
@@ -389,6 +421,12 @@ def test_unclipped_bias_fix_points_are_the_finest_that_clip_nothing(float_model,
     for bias in biases:
         values = trained.bias_values(bias).detach().double().numpy()
         assert result.fix_points[bias] <= unclipped_fix_point(values), bias
+    again = "a.bias: fix point 9 -> 8 (unclipped)"
+    monkeypatch.setattr(qat.training, "unclip_biases", lambda model: [again])  # a bias pushed finer every step
+    config.steps = 3
+    assert qat.train(images.images, None, tmp_path / "c", config, weights=weights_path, progress=False).shift_moves == [
+        again
+    ]
     moves = ["a.bias: fix point 9 -> 8 (unclipped)", "b.weight: fix point 3 -> 2 (shift_cut 17)"]
     text = qat.format_result(qat.QatResult("c.pt", 1, 0.0, [], {}, moves))
     assert "bias held unclipped: a.bias" in text and "DPU shift limit: b.weight" in text

@@ -27,6 +27,7 @@ class QatConfig:
     distill: float = 1.0  # "labels" only; re-checked on the held-out pairs (docs/HELD_OUT.md): 1 beats 4 on prec@3
     heatmap_weight: float = 1.0  # "fidelity" only: weight of the log-heatmap term around the threshold
     count_weight: float = 0.0  # "fidelity" only: weight of the per-image point-count term
+    matching_weight: float = 0.0  # "fidelity" only: weight of the descriptor neighbour-distribution term
     descriptor_weight: float = 1.0
     bias_fix_points: str = "trained"  # or "unclipped": never finer than the finest that clips none of its values
     photometric: bool = False  # each view photometrically changed as in SuperPoint's training (qat/photometric.py)
@@ -51,6 +52,9 @@ class QatConfig:
             raise ConfigError(
                 f"the image size {self.image_size} must be multiples of 8 and at least the training size {self.size}"
             )
+        if min(self.heatmap_weight, self.count_weight, self.matching_weight) < 0:
+            weights = (self.heatmap_weight, self.count_weight, self.matching_weight)
+            raise ConfigError(f"the heatmap, count and matching weights must be >= 0, got {weights}")
         if self.steps < 0 or self.batch < 1:
             raise ConfigError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -74,4 +78,4 @@ class QatResult:
     seconds: float
     losses: List[Dict[str, float]]
     fix_points: Dict[str, int]
-    shift_moves: List[str]  # fix points moved into the DPU's shift limits, or to hold a bias unclipped
+    shift_moves: List[str]  # each distinct fix-point move into the DPU's shift limits, or to hold a bias unclipped

@@ -3,7 +3,8 @@
 "labels": cell cross-entropy on an image and its warp against homographic-adaptation labels, the descriptor hinge
 over the warped pair, and distillation to the float model. "fidelity": the float model is the target, and what
 decides a keypoint is weighted most: the 65-way KL per cell, the log-heatmap around the detection threshold (where a
-point flips in or out, or loses its NMS contest to a neighbour), and the descriptor cosine.
+point flips in or out, or loses its NMS contest to a neighbour), the descriptor cosine, and optionally the point
+count and the descriptors' neighbour distributions across the image and its warp (what matching reads).
 """
 
 from typing import Dict, Sequence
@@ -159,6 +160,39 @@ def point_count(semi, semi_t, threshold: float = DEFAULT_THRESHOLD, width: float
     return ((torch.log1p(soft_count(semi)) - torch.log1p(soft_count(semi_t))) ** 2).mean()
 
 
+MATCHING_TEMPERATURE = 0.1  # a cosine gap of 0.1 is a factor e between two neighbours' probabilities
+
+
+def matching_fidelity(desc, semi_t, desc_t, threshold: float = DEFAULT_THRESHOLD, temperature=MATCHING_TEMPERATURE):
+    """KL(teacher || student) of each point cell's distribution over the other view's cells, mean over the images.
+
+    ``desc`` holds the images then their warps (2b views, as ``qat_losses`` builds ``x``). For every cell where the
+    teacher has a pixel at or above ``threshold`` (where a keypoint can be), the softmax over its descriptor's cosine
+    to every cell of the other view, divided by ``temperature``; both ways. The cosine term weighs every cell's error
+    alike, but matching reads only which neighbour is nearest: FP32's nearest and second-nearest neighbour in the warp
+    differ by a median 0.04 of cosine on the validation views, about the INT8 descriptors' error, and the shipped model
+    changes 8 % of those nearest neighbours (docs/QAT.md).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    views = desc.shape[0]
+    student_d = F.normalize(desc.flatten(2), dim=1)
+    teacher_d = F.normalize(desc_t.flatten(2), dim=1)
+    points = (F.softmax(semi_t, dim=1)[:, :64].amax(1) >= threshold).flatten(1)
+    losses = []
+    for i in range(views):
+        j = (i + views // 2) % views
+        rows = points[i]
+        if not bool(rows.any()):
+            losses.append(desc.new_zeros(()))
+            continue
+        log_s = F.log_softmax(student_d[i][:, rows].T @ student_d[j] / temperature, dim=1)
+        log_t = F.log_softmax(teacher_d[i][:, rows].T @ teacher_d[j] / temperature, dim=1)
+        losses.append(F.kl_div(log_s, log_t, log_target=True, reduction="batchmean"))
+    return torch.stack(losses).mean()
+
+
 def per_image_mean(values, mask):
     """The mean over the images of each image's mean of ``values`` where ``mask`` holds (0 for an image without).
 
@@ -191,7 +225,8 @@ def student(model, x, config: QatConfig):
 
 
 def fidelity_losses(model, teacher, x, config: QatConfig) -> Dict[str, "object"]:
-    """The "fidelity" objective: KL per cell, the log-heatmap term, the descriptor cosine (torch scalars)."""
+    """The "fidelity" objective: KL per cell, the log-heatmap term, the descriptor cosine, and the point-count and
+    matching terms where weighted (torch scalars)."""
     import torch
 
     semi, desc = student(model, x, config)
@@ -204,6 +239,9 @@ def fidelity_losses(model, teacher, x, config: QatConfig) -> Dict[str, "object"]
     if config.count_weight > 0:
         terms["count"] = point_count(semi, semi_t)
         terms["total"] = terms["total"] + config.count_weight * terms["count"]
+    if config.matching_weight > 0:
+        terms["matching"] = matching_fidelity(desc, semi_t, desc_t)
+        terms["total"] = terms["total"] + config.matching_weight * terms["matching"]
     return terms
 
 

@@ -118,7 +118,7 @@ def train(
     teacher = deployable(net).to(device).eval()
     rng = np.random.default_rng(config.seed)
     calib = images[rng.choice(len(images), size=min(config.calibration_images, len(images)), replace=False)]
-    start, history, moves = 0, [], []
+    start, history, moves = 0, [], {}  # each distinct move once, in the order first made
     state = {"config": asdict(config)}
     resume = read_checkpoint(checkpoint) if checkpoint.is_file() else None
     if resume is not None and _same_run(resume["state"].get("config", {}), state["config"]):
@@ -139,7 +139,7 @@ def train(
         payload = None
     model = model.to(device).train()
     if config.bias_fix_points == "unclipped":
-        moves += unclip_biases(model) + model.enforce_dpu_limits()
+        moves.update(dict.fromkeys(unclip_biases(model) + model.enforce_dpu_limits()))
     net = model
     if ranks.distributed:
         from torch.nn.parallel import DistributedDataParallel
@@ -167,8 +167,8 @@ def train(
         factor = _set_lr(optimizer, config, step)
         backward_step(terms["total"], optimizer, scaler)
         if config.bias_fix_points == "unclipped":
-            moves += unclip_biases(model)
-        moves += model.enforce_dpu_limits()
+            moves.update(dict.fromkeys(unclip_biases(model)))
+        moves.update(dict.fromkeys(model.enforce_dpu_limits()))
         distributed.check_in_sync(model, ranks)
         row = {k: float(distributed.mean_over_ranks(v.detach(), ranks)) for k, v in terms.items()}
         history.append(row)
@@ -179,7 +179,7 @@ def train(
     if ranks.main and start == config.steps:
         save_checkpoint(checkpoint, model, optimizer, config.steps, {**state, "history": history}, scaler)
     distributed.barrier(ranks)
-    return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), moves)
+    return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), list(moves))
 
 
 def _float_form(qat_model, like):
@@ -209,6 +209,6 @@ def format_result(result: QatResult) -> str:
         f"{len(result.fix_points)} quantised tensors; fix points of the outputs: semi "
         f"{result.fix_points.get('semi')}, desc {result.fix_points.get('desc')}"
     )
-    for m in sorted(set(result.shift_moves))[:10]:
+    for m in sorted(result.shift_moves)[:10]:
         lines.append(f"{'bias held unclipped' if m.endswith('(unclipped)') else 'DPU shift limit'}: {m}")
     return "\n".join(lines)
