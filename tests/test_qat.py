@@ -265,6 +265,8 @@ def test_matching_term_reads_the_point_cells_neighbour_distributions(float_model
     assert losses[-1] < 0.8 * losses[0], losses
     with pytest.raises(ConfigError, match="matching weights must be >= 0"):
         qat.QatConfig(matching_weight=-1.0)
+    with pytest.raises(ConfigError, match="belong to the fidelity objective"):
+        qat.QatConfig(objective="labels", matching_weight=1.0)
 
 
 def test_crops_keep_the_cell_grid_and_shift_the_labels(images, plain_labels):

@@ -55,6 +55,11 @@ class QatConfig:
         if min(self.heatmap_weight, self.count_weight, self.matching_weight) < 0:
             weights = (self.heatmap_weight, self.count_weight, self.matching_weight)
             raise ConfigError(f"the heatmap, count and matching weights must be >= 0, got {weights}")
+        if self.objective == "labels" and (self.count_weight or self.matching_weight):
+            raise ConfigError(
+                "the count and matching terms belong to the fidelity objective; add --objective fidelity, or leave "
+                "--count-weight and --matching-weight at 0"
+            )
         if self.steps < 0 or self.batch < 1:
             raise ConfigError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
         if self.lr_schedule not in LR_SCHEDULES:
