@@ -427,12 +427,16 @@ save_checkpoint(out, model, None, step=payloads[0]['step'], state=payloads[0]['s
   [ -f "${CAND[soup123m1]}" ] || ${PYTHON:-python} -c "import onnx, sys
 from superpoint_dpu.quantize.count_calibration import shift_detector_bias as s
 onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAND[soup123m1]}"
+  # a candidate on the validation: the val_indoor and KITTI pairs, and the keypoints kept on both sets of views
+  validate() {
+    for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" "$1"; done
+    for views in "indoor:$V/refs" "kitti:$KITTI"; do
+      [ -f "$V/fid_${views%%:*}_$1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$1]}" \
+          --images "${views#*:}" --sensitivity-images 0 --json "$V/fid_${views%%:*}_$1.json"
+    done
+  }
   for name in soup123 soup123m1 qats3c700; do
-    for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" "$name"; done
-    [ -f "$V/fid_indoor_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
-        --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_${name}.json"
-    [ -f "$V/fid_kitti_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
-        --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_${name}.json"
+    validate "$name"
     $B eval compare "$V/val_indoor_qat350c.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
         --metrics prec@3 H@3 AUC@3 AUC@10 matches
   done
@@ -451,11 +455,7 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
         "$S/homography" "$S/images" --out "$P/$name" --weights optical --bits 8 --objective fidelity \
         --image-size 480x640 --steps 350 --match-count "$flag" --seed "$seed"
     CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"
-    for set in val_indoor kitti_v kitti_i; do int8_run "$V" "$set" "$V/pairs/$set" "$name"; done
-    [ -f "$V/fid_indoor_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
-        --images "$V/refs" --sensitivity-images 0 --json "$V/fid_indoor_${name}.json"
-    [ -f "$V/fid_kitti_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
-        --images "$KITTI" --sensitivity-images 0 --json "$V/fid_kitti_${name}.json"
+    validate "$name"
     $B eval compare "$V/val_indoor_fp32.json" "$V/val_indoor_${name}.json" --a "onnx ps" --b "int8 ps" \
         --metrics prec@3 H@3 AUC@3 AUC@10 matches
     $B eval compare "$V/val_indoor_${ref}.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
