@@ -435,6 +435,29 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
           --images "${views#*:}" --sensitivity-images 0 --json "$V/fid_${views%%:*}_$1.json"
     done
   }
+  # NAME REF: a candidate's validation and the differences rule v3 reads (against FP32, and against REF, the shipped
+  # recipe at the candidate's seed)
+  rule_v3() {
+    validate "$1"
+    $B eval compare "$V/val_indoor_fp32.json" "$V/val_indoor_$1.json" --a "onnx ps" --b "int8 ps" \
+        --metrics prec@3 H@3 AUC@3 AUC@10 matches
+    $B eval compare "$V/val_indoor_$2.json" "$V/val_indoor_$1.json" --a "int8 ps" --b "int8 ps" \
+        --metrics prec@3 H@3 AUC@3 AUC@10 matches
+    $B eval compare "$V/kitti_v_fp32.json" "$V/kitti_v_$1.json" --a "onnx ps" --b "int8 ps" --metrics H@3 AUC@3
+  }
+  # NAME: a candidate the validation adopted, once on every held-out set beside the shipped model's runs
+  held_out_scores() {
+    for set in $XSETS; do int8_run "$X" "$set" "$X/pairs/$set" "$1"; done
+    for set in real outdoor_v; do int8_run "$Y" "$set" "${YSETS[$set]}" "$1"; done
+    for r in real outdoor indoor; do
+      [ -f "$Y/fid_${r}_$1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$1]}" \
+          --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_$1.json"
+    done
+    if [ -n "${SUPERGLUE:-}" ]; then
+      [ -f "$X/fid_indoor_x_$1.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$1]}" \
+          --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_$1.json"
+    fi
+  }
   for name in soup123 soup123m1 qats3c700; do
     validate "$name"
     $B eval compare "$V/val_indoor_qat350c.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
@@ -455,25 +478,17 @@ onnx.save(s(onnx.load(sys.argv[1]), -1), sys.argv[2])" "${CAND[soup123]}" "${CAN
         "$S/homography" "$S/images" --out "$P/$name" --weights optical --bits 8 --objective fidelity \
         --image-size 480x640 --steps 350 --match-count "$flag" --seed "$seed"
     CAND[$name]="$P/$name/export/superpoint_qat_int8_480x640.onnx"
-    validate "$name"
-    $B eval compare "$V/val_indoor_fp32.json" "$V/val_indoor_${name}.json" --a "onnx ps" --b "int8 ps" \
-        --metrics prec@3 H@3 AUC@3 AUC@10 matches
-    $B eval compare "$V/val_indoor_${ref}.json" "$V/val_indoor_${name}.json" --a "int8 ps" --b "int8 ps" \
-        --metrics prec@3 H@3 AUC@3 AUC@10 matches
-    $B eval compare "$V/kitti_v_fp32.json" "$V/kitti_v_${name}.json" --a "onnx ps" --b "int8 ps" --metrics H@3 AUC@3
+    rule_v3 "$name" "$ref"
   done
-  for name in qatu0 qatm0; do
-    for set in $XSETS; do int8_run "$X" "$set" "$X/pairs/$set" "$name"; done
-    for set in real outdoor_v; do int8_run "$Y" "$set" "${YSETS[$set]}" "$name"; done
-    for r in real outdoor indoor; do
-      [ -f "$Y/fid_${r}_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" --int8 "${CAND[$name]}" \
-          --images "$Y/refs/$r" --sensitivity-images 0 --json "$Y/fid_${r}_${name}.json"
-    done
-    if [ -n "${SUPERGLUE:-}" ]; then
-      [ -f "$X/fid_indoor_x_${name}.json" ] || timed $B fidelity --fp32 "$P/ptq_int8_fp32.onnx" \
-          --int8 "${CAND[$name]}" --images "$X/indoor_x_images" --sensitivity-images 0 --json "$X/fid_indoor_x_${name}.json"
-    fi
-  done
+  for name in qatu0 qatm0; do held_out_scores "$name"; done
+  # 18. the shipped recipe at scale on a GPU (docs/HELD_OUT.md, "The INT8 recipe at scale"; rule v3 registered before
+  # any run of it): seed 0 of tools/gpu_int8.sh, its archive int8_s0.tar.gz unpacked, the folder int8_s0 given as
+  # GPU_INT8=PATH (qatg0); the validation, then the held-out sets once, with QATG0_ADOPTED=1 after the rule adopts it
+  if [ -n "${GPU_INT8:-}" ]; then
+    CAND[qatg0]="$GPU_INT8/export/superpoint_qat_int8_480x640.onnx"
+    rule_v3 qatg0 qat350c
+    [ "${QATG0_ADOPTED:-0}" != 1 ] || held_out_scores qatg0
+  fi
   for folder in "$X" "$Y"; do
     $B eval tables "$folder" --bar prec@3=0.02,H@3=0.03 --metrics prec@3 H@3 AUC@3 AUC@10 | tee "$folder/tables_m.md"
   done

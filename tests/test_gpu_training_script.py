@@ -1,8 +1,9 @@
-"""tools/gpu_training.sh, the prepared GPU run, end to end on the CPU at a tiny size (one step per stage)."""
+"""The prepared GPU runs (tools/gpu_training.sh, tools/gpu_int8.sh), end to end on the CPU at a tiny size."""
 
 import os
 import subprocess
 import sys
+import tarfile
 from pathlib import Path
 
 import pytest
@@ -46,3 +47,48 @@ def test_the_gpu_script_needs_images(tmp_path):
         ["bash", str(ROOT / "tools" / "gpu_training.sh"), str(tmp_path)], capture_output=True, text=True
     )
     assert done.returncode == 2 and "training image folders" in done.stderr
+
+
+def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_path, weights_path):
+    settings = {"DEVICE": "cpu", "SIZE": "48x64", "IMAGE_SIZE": "48x64", "BATCH": "1", "EXPORT": "48x64"}
+    settings.update({"SEEDS": "0 1", "BUDGET_S": "4", "PROBE_STEPS": "2", "STEP_MULTIPLE": "2"})
+    env = {**os.environ, **settings, "SUPERPOINT_DPU": f"{sys.executable} -m superpoint_dpu"}
+    env["SUPERPOINT_DPU_WEIGHTS"] = str(weights_path)
+    out = tmp_path / "run"
+    done = subprocess.run(
+        ["bash", str(ROOT / "tools" / "gpu_int8.sh"), str(out), str(TUM[0].parent)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    stages = [line.split()[1:3] for line in (out / "times.txt").read_text().splitlines()]
+    assert stages == [[s, "rc=0"] for s in ("probe", "int8_s0", "pack_0", "int8_s1", "pack_1")]
+    probe_seconds = max(1, int((out / "probe.log").read_text().split(" s this run")[0].rsplit(" ", 1)[1]))
+    steps = max(2, 4 * 2 // (2 * probe_seconds) // 2 * 2)  # BUDGET_S x PROBE / (seeds x s), whole 2s
+    assert (out / "steps.txt").read_text().startswith(f"steps {steps}: probe 2 steps in {probe_seconds} s")
+    for seed in (0, 1):
+        state = read_checkpoint(out / f"int8_s{seed}" / "checkpoint.pt")
+        assert state["step"] == steps and state["state"]["config"]["seed"] == seed
+        assert state["state"]["config"]["objective"] == "fidelity"
+        with tarfile.open(out / f"int8_s{seed}.tar.gz") as archive:
+            names = set(archive.getnames())
+        assert f"int8_s{seed}/export/superpoint_qat_int8_48x64.onnx" in names, sorted(names)
+        assert {f"int8_s{seed}.log", "steps.txt"} <= names
+        assert "(--match-count)" in (out / f"int8_s{seed}.log").read_text()
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [({}, "training image folders"), ({"BUDGET_S": "0"}, "whole numbers above 0"), ({"SEEDS": " "}, "SEEDS is empty")],
+)
+def test_the_int8_script_refuses_bad_settings(tmp_path, settings, message):
+    args = [str(tmp_path)] + ([str(TUM[0].parent)] if settings else [])
+    done = subprocess.run(
+        ["bash", str(ROOT / "tools" / "gpu_int8.sh"), *args],
+        env={**os.environ, **settings},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and message in done.stderr, done.stderr

@@ -16,15 +16,8 @@ DEVICE=${DEVICE:-cuda} SIZE=${SIZE:-240x320} BATCH=${BATCH:-8} EXPORT=${EXPORT:-
 read -r -a EXCLUDE_ARGS <<< "${EXCLUDE:+--exclude $EXCLUDE}"
 mkdir -p "$OUT"
 status=0
-stage() {  # stage NAME COMMAND...: run it, log its seconds and exit status
-  local name=$1 t0=$SECONDS rc
-  shift
-  "$@" > "$OUT/$name.log" 2>&1
-  rc=$?
-  echo "$(date +%T) $name rc=$rc $((SECONDS - t0)) s" | tee -a "$OUT/times.txt"
-  [ $rc -eq 0 ] || { [ $status -ne 0 ] || status=$rc; }
-  return $rc
-}
+# shellcheck source=tools/stage.sh
+source "$(dirname "${BASH_SOURCE[0]}")/stage.sh"
 common=(--images "$@" "${EXCLUDE_ARGS[@]}" --size "$SIZE" --device "$DEVICE" --batch "$BATCH" --labels "$OUT/labels"
   --homographies "${HOMOGRAPHIES:-25}" --lr-schedule cosine)  # constant lr made INT4 worse after 500 CPU steps
 qat=("${common[@]}" --amp "${AMP:-off}")
