@@ -5,6 +5,7 @@ Real images from data/ at tiny sizes, the real default weights; QAT itself runs 
 
 import json
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,6 +215,23 @@ def test_fidelity_objective_trains_without_labels_and_reduces_its_loss(float_mod
         qat.train(images.images, None, tmp_path / "b", qat.QatConfig(size=SIZE), weights=weights_path, progress=False)
     with pytest.raises(ConfigError, match="objective must be one of"):
         qat.QatConfig(objective="distill")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (tools/gpu_int8.sh's device)")
+def test_training_on_cuda_starts_from_the_cpu_fix_points_and_exports(images, tmp_path, weights_path):
+    """What tools/gpu_int8.sh runs, on the GPU: the calibration feeds the teacher on the training device, and every
+    term and fix-point rule runs there."""
+    config = qat.QatConfig(steps=0, batch=2, size=SIZE, calibration_images=2, objective="fidelity", matching_weight=1)
+    start = {}
+    for device in ("cpu", "cuda"):
+        config.device = device
+        start[device] = qat.train(images.images, None, tmp_path / device, config, weights=weights_path, progress=False)
+    assert start["cuda"].fix_points == start["cpu"].fix_points
+    config.steps, config.bias_fix_points = 2, "unclipped"
+    result = qat.train(images.images, None, tmp_path / "trained", config, weights=weights_path, progress=False)
+    assert result.steps == 2 and {"kl", "cosine", "heatmap", "matching", "total"} <= set(result.losses[0])
+    report = qat_export.export_qat(result.checkpoint, tmp_path / "export", *SIZE, weights=weights_path)
+    assert Path(report.int8_model).is_file()
 
 
 def test_point_count_term_sees_a_shift_of_the_response_level_and_pushes_it_back():

@@ -116,7 +116,8 @@ def check_in_sync(model, ranks: Ranks) -> None:
     import torch
     import torch.distributed as dist
 
-    fix = torch.tensor([float(v) for v in model.fix_points().values()], dtype=torch.float64)
+    device = next(model.parameters()).device  # NCCL reduces CUDA tensors only
+    fix = torch.tensor([float(v) for v in model.fix_points().values()], dtype=torch.float64, device=device)
     low, high = fix.clone(), fix.clone()
     dist.all_reduce(low, op=dist.ReduceOp.MIN)
     dist.all_reduce(high, op=dist.ReduceOp.MAX)

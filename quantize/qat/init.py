@@ -39,10 +39,11 @@ def initial_fix_points(source, images: np.ndarray, spec: BitSpec) -> Dict[str, i
         hooks.append(source.convs[name].register_forward_hook(keep(out)))
         if name in source.adds:
             hooks.append(source.adds[name].register_forward_hook(keep(f"{name}.affine.act")))
+    device = next(source.parameters()).device  # train() hands over the teacher, on the training device
     try:
         with torch.no_grad():
             for image in images:
-                source(torch.from_numpy(np.ascontiguousarray(image, np.float32))[None, None])
+                source(torch.from_numpy(np.ascontiguousarray(image, np.float32))[None, None].to(device))
     finally:
         for h in hooks:
             h.remove()
