@@ -1,6 +1,7 @@
 """The prepared GPU runs (tools/gpu_training.sh, tools/gpu_int8.sh), end to end on the CPU at a tiny size."""
 
 import os
+import re
 import subprocess
 import sys
 import tarfile
@@ -51,7 +52,7 @@ def test_the_gpu_script_needs_images(tmp_path):
 
 def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_path, weights_path):
     settings = {"DEVICE": "cpu", "SIZE": "48x64", "IMAGE_SIZE": "48x64", "BATCH": "1", "EXPORT": "48x64"}
-    settings.update({"SEEDS": "0 1", "BUDGET_S": "4", "PROBE_STEPS": "2", "STEP_MULTIPLE": "2"})
+    settings.update({"SEEDS": "0 1", "BUDGET_S": "4", "PROBE_STEPS": "3", "STEP_MULTIPLE": "2"})
     env = {**os.environ, **settings, "SUPERPOINT_DPU": f"{sys.executable} -m superpoint_dpu"}
     env["SUPERPOINT_DPU_WEIGHTS"] = str(weights_path)
     out = tmp_path / "run"
@@ -65,9 +66,9 @@ def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_
     assert done.returncode == 0, done.stdout + done.stderr
     stages = [line.split()[1:3] for line in (out / "times.txt").read_text().splitlines()]
     assert stages == [[s, "rc=0"] for s in ("probe", "int8_s0", "pack_0", "int8_s1", "pack_1")]
-    probe_seconds = max(1, int((out / "probe.log").read_text().split(" s this run")[0].rsplit(" ", 1)[1]))
-    steps = max(2, 4 * 2 // (2 * probe_seconds) // 2 * 2)  # BUDGET_S x PROBE / (seeds x s), whole 2s
-    assert (out / "steps.txt").read_text().startswith(f"steps {steps}: probe 2 steps in {probe_seconds} s")
+    per_step = re.search(r"\(([0-9.]+) s a step after the first\)", (out / "probe.log").read_text()).group(1)
+    steps = max(2, int(4 / (2 * max(float(per_step), 0.001)) / 2) * 2)  # BUDGET_S / (seeds x s), whole 2s
+    assert (out / "steps.txt").read_text().startswith(f"steps {steps}: {per_step} s a step in the probe (3 steps")
     for seed in (0, 1):
         state = read_checkpoint(out / f"int8_s{seed}" / "checkpoint.pt")
         assert state["step"] == steps and state["state"]["config"]["seed"] == seed
@@ -81,7 +82,12 @@ def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_
 
 @pytest.mark.parametrize(
     "settings, message",
-    [({}, "training image folders"), ({"BUDGET_S": "0"}, "whole numbers above 0"), ({"SEEDS": " "}, "SEEDS is empty")],
+    [
+        ({}, "training image folders"),
+        ({"BUDGET_S": "0"}, "whole numbers above 0"),
+        ({"PROBE_STEPS": "1"}, "at least 2"),
+        ({"SEEDS": " "}, "SEEDS is empty"),
+    ],
 )
 def test_the_int8_script_refuses_bad_settings(tmp_path, settings, message):
     args = [str(tmp_path)] + ([str(TUM[0].parent)] if settings else [])

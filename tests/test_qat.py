@@ -333,6 +333,17 @@ def test_an_fp16_run_resumes_at_its_gradient_scale(tmp_path, images, plain_label
     assert "scaler" not in qat.read_checkpoint(path)
 
 
+def test_step_seconds_leave_this_runs_first_step_out(images, tmp_path, weights_path):
+    """tools/gpu_int8.sh sizes its runs from this figure; the first step carries the warm-up."""
+    config = qat.QatConfig(steps=3, batch=1, size=SIZE, calibration_images=1, objective="fidelity")
+    result = qat.train(images.images, None, tmp_path, config, weights=weights_path, progress=False)
+    assert 0 < 2 * result.step_seconds <= result.seconds
+    assert f"({result.step_seconds:.3f} s a step after the first)" in qat.format_result(result).splitlines()[0]
+    config.steps = 4  # resumed: one step in this run, no figure
+    result = qat.train(images.images, None, tmp_path, config, weights=weights_path, progress=False)
+    assert result.step_seconds is None and "a step after the first" not in qat.format_result(result)
+
+
 def test_cosine_schedule_anneals_both_learning_rates(trained):
     checkpoint, _ = trained
     config = qat.QatConfig(steps=3, size=SIZE, lr_schedule="cosine")  # as the fixture trained

@@ -7,9 +7,10 @@
 #   images load at; SIZE smaller trains on crops), BATCH (8), BUDGET_S (330: training seconds for all seeds together),
 #   PROBE_STEPS (20), STEP_MULTIPLE (25), EXPORT (480x640), WEIGHTS (optical), EXTRA (more qat flags, e.g.
 #   "--bias-fix-points unclipped"), EXCLUDE (folders the training must not use), SUPERPOINT_DPU (superpoint-dpu).
-# The probe trains PROBE_STEPS steps of seed 0 and is thrown away; its training seconds (qat's own figure, the model
-# build left out) give the steps: BUDGET_S / (seeds x seconds per step), down to a multiple of STEP_MULTIPLE, at least
-# one multiple. OUT/times.txt has every stage's seconds and exit status, OUT/steps.txt the steps chosen and why.
+# The probe trains PROBE_STEPS steps of seed 0 and is thrown away; its seconds a step after the first (qat's own
+# figure: the model build and the first step's warm-up left out) give the steps: BUDGET_S / (seeds x seconds a step),
+# down to a multiple of STEP_MULTIPLE, at least one multiple. OUT/times.txt has every stage's seconds and exit
+# status, OUT/steps.txt the steps chosen and why.
 set -uo pipefail
 OUT=$(realpath -m "${1:?an output folder}")
 shift
@@ -23,6 +24,7 @@ for value in "$PROBE" "$MULTIPLE" "$BUDGET"; do
   [[ $value =~ ^[1-9][0-9]*$ ]] || { echo "gpu_int8.sh: PROBE_STEPS, STEP_MULTIPLE and BUDGET_S must be whole" \
     "numbers above 0, got '$value'" >&2; exit 2; }
 done
+[ "$PROBE" -ge 2 ] || { echo "gpu_int8.sh: PROBE_STEPS must be at least 2 (the first step is left out)" >&2; exit 2; }
 [ ${#SEED_LIST[@]} -gt 0 ] || { echo "gpu_int8.sh: SEEDS is empty; give at least one seed, e.g. SEEDS=0" >&2; exit 2; }
 mkdir -p "$OUT"
 status=0
@@ -32,13 +34,12 @@ recipe=(--images "$@" "${EXCLUDE_ARGS[@]}" --weights "${WEIGHTS:-optical}" --bit
   --size "${SIZE:-480x640}" --image-size "${IMAGE_SIZE:-480x640}" --batch "${BATCH:-8}" --device "${DEVICE:-cuda}"
   "${EXTRA_ARGS[@]}")
 stage probe "${B[@]}" qat "${recipe[@]}" --steps "$PROBE" --seed 0 --no-export --out "$OUT/probe" || exit $status
-seconds=$(sed -n 's/^QAT checkpoint .*: [0-9]* steps, \([0-9]*\) s this run$/\1/p' "$OUT/probe.log")
-[ -n "$seconds" ] || { echo "gpu_int8.sh: no 'N steps, S s this run' line in $OUT/probe.log" >&2; exit 3; }
-[ "$seconds" -gt 0 ] || seconds=1  # qat prints whole seconds: a probe under 0.5 s counts as 1
-steps=$(( BUDGET * PROBE / (${#SEED_LIST[@]} * seconds) / MULTIPLE * MULTIPLE ))
-[ "$steps" -ge "$MULTIPLE" ] || steps=$MULTIPLE
-echo "steps $steps: probe $PROBE steps in $seconds s, budget $BUDGET s for ${#SEED_LIST[@]} seed(s)" \
-  | tee "$OUT/steps.txt"
+per_step=$(sed -n 's/^QAT checkpoint .* s this run (\([0-9.]*\) s a step after the first)$/\1/p' "$OUT/probe.log")
+[ -n "$per_step" ] || { echo "gpu_int8.sh: no '(S s a step after the first)' in $OUT/probe.log" >&2; exit 3; }
+steps=$(awk -v b="$BUDGET" -v n="${#SEED_LIST[@]}" -v s="$per_step" -v m="$MULTIPLE" \
+  'BEGIN { k = int(b / (n * (s > 0.001 ? s : 0.001)) / m) * m; print (k < m ? m : k) }')
+echo "steps $steps: $per_step s a step in the probe ($PROBE steps, the first left out), budget $BUDGET s for" \
+  "${#SEED_LIST[@]} seed(s)" | tee "$OUT/steps.txt"
 for seed in "${SEED_LIST[@]}"; do
   run=int8_s$seed
   stage "$run" "${B[@]}" qat "${recipe[@]}" --steps "$steps" --seed "$seed" --match-count \

@@ -84,3 +84,4 @@ class QatResult:
     losses: List[Dict[str, float]]
     fix_points: Dict[str, int]
     shift_moves: List[str]  # each distinct fix-point move into the DPU's shift limits, or to hold a bias unclipped
+    step_seconds: Optional[float] = None  # a step's seconds after this run's first (warm-up left out); None under 2

@@ -110,6 +110,8 @@ def train(
     if config.batch % ranks.world:
         raise ConfigError(f"--batch {config.batch} does not divide among {ranks.world} ranks; make it a multiple")
     device = torch.device(distributed.init(ranks, config.device))
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # every step has the same shapes: time each conv's algorithms once
     torch.manual_seed(config.seed)
     out_dir = Path(out_dir)
     checkpoint = out_dir / "checkpoint.pt"
@@ -161,6 +163,7 @@ def train(
     scaler = grad_scaler(config, device)
     if scaler is not None and payload is not None and "scaler" in payload:  # not when resumed from another amp
         scaler.load_state_dict(payload["scaler"])
+    warm = None  # when this run's first step ended: CUDA and cuDNN warm up in it
     for step in bar:
         terms = qat_losses(net, teacher, step_batch(images, labels, step, config, ranks, warp), config, device)
         optimizer.zero_grad()
@@ -176,10 +179,16 @@ def train(
         done = step + 1
         if ranks.main and (done % config.checkpoint_every == 0 or done == config.steps):
             save_checkpoint(checkpoint, model, optimizer, done, {**state, "history": history}, scaler)
+        if step == start:
+            warm = time.perf_counter()
     if ranks.main and start == config.steps:
         save_checkpoint(checkpoint, model, optimizer, config.steps, {**state, "history": history}, scaler)
+    end = time.perf_counter()
+    step_seconds = (end - warm) / (config.steps - start - 1) if config.steps - start >= 2 else None
     distributed.barrier(ranks)
-    return QatResult(str(checkpoint), config.steps, time.perf_counter() - t0, history, model.fix_points(), list(moves))
+    return QatResult(
+        str(checkpoint), config.steps, end - t0, history, model.fix_points(), list(moves), step_seconds=step_seconds
+    )
 
 
 def _float_form(qat_model, like):
@@ -203,6 +212,8 @@ def format_result(result: QatResult) -> str:
     first = result.losses[0] if result.losses else {}
     last = result.losses[-1] if result.losses else {}
     lines = [f"QAT checkpoint {result.checkpoint}: {result.steps} steps, {result.seconds:.0f} s this run"]
+    if result.step_seconds is not None:
+        lines[0] += f" ({result.step_seconds:.3f} s a step after the first)"
     if first:
         lines.append("loss " + ", ".join(f"{k} {first[k]:.3f} -> {last[k]:.3f}" for k in first))
     lines.append(
