@@ -55,7 +55,8 @@ def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_
     settings.update({"SEEDS": "0 1", "BUDGET_S": "4", "PROBE_STEPS": "3", "STEP_MULTIPLE": "2"})
     env = {**os.environ, **settings, "SUPERPOINT_DPU": f"{sys.executable} -m superpoint_dpu"}
     env["SUPERPOINT_DPU_WEIGHTS"] = str(weights_path)
-    out = tmp_path / "run"
+    out, results = tmp_path / "run", tmp_path / "results"
+    env["RESULTS"] = str(results)
     done = subprocess.run(
         ["bash", str(ROOT / "tools" / "gpu_int8.sh"), str(out), str(TUM[0].parent)],
         env=env,
@@ -78,6 +79,9 @@ def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_
         assert f"int8_s{seed}/export/superpoint_qat_int8_48x64.onnx" in names, sorted(names)
         assert {f"int8_s{seed}.log", "steps.txt"} <= names
         assert "(--match-count)" in (out / f"int8_s{seed}.log").read_text()
+    kept = {"times.txt", "steps.txt", "probe.log", "int8_s0.tar.gz", "int8_s1.tar.gz"}
+    assert {p.name for p in results.iterdir()} == kept
+    assert (results / "times.txt").read_text() == (out / "times.txt").read_text()
 
 
 @pytest.mark.parametrize(

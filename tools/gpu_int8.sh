@@ -6,7 +6,9 @@
 # Settings (environment): DEVICE (cuda), SEEDS ("0"), SIZE (480x640: what trains), IMAGE_SIZE (480x640: the size the
 #   images load at; SIZE smaller trains on crops), BATCH (8), BUDGET_S (330: training seconds for all seeds together),
 #   PROBE_STEPS (20), STEP_MULTIPLE (25), EXPORT (480x640), WEIGHTS (optical), EXTRA (more qat flags, e.g.
-#   "--bias-fix-points unclipped"), EXCLUDE (folders the training must not use), SUPERPOINT_DPU (superpoint-dpu).
+#   "--bias-fix-points unclipped"), EXCLUDE (folders the training must not use), SUPERPOINT_DPU (superpoint-dpu),
+#   RESULTS (a folder that gets times.txt, steps.txt, the probe's log and each archive as soon as each is written, so
+#   that a call stopped at its time limit still returns what finished; the device call's $OUT).
 # The probe trains PROBE_STEPS steps of seed 0 and is thrown away; its seconds a step after the first (qat's own
 # figure: the model build and the first step's warm-up left out) give the steps: BUDGET_S / (seeds x seconds a step),
 # down to a multiple of STEP_MULTIPLE, at least one multiple. OUT/times.txt has every stage's seconds and exit
@@ -30,20 +32,25 @@ mkdir -p "$OUT"
 status=0
 # shellcheck source=tools/stage.sh
 source "$(dirname "${BASH_SOURCE[0]}")/stage.sh"
+keep() { [ -z "${RESULTS:-}" ] || cp "$@" "$OUT/times.txt" "$RESULTS/"; }  # keep FILE...: copy them out now
 recipe=(--images "$@" "${EXCLUDE_ARGS[@]}" --weights "${WEIGHTS:-optical}" --bits 8 --objective fidelity
   --size "${SIZE:-480x640}" --image-size "${IMAGE_SIZE:-480x640}" --batch "${BATCH:-8}" --device "${DEVICE:-cuda}"
   "${EXTRA_ARGS[@]}")
-stage probe "${B[@]}" qat "${recipe[@]}" --steps "$PROBE" --seed 0 --no-export --out "$OUT/probe" || exit $status
+[ -z "${RESULTS:-}" ] || mkdir -p "$RESULTS"
+stage probe "${B[@]}" qat "${recipe[@]}" --steps "$PROBE" --seed 0 --no-export --out "$OUT/probe"
+keep "$OUT/probe.log"
+[ $status -eq 0 ] || exit $status
 per_step=$(sed -n 's/^QAT checkpoint .* s this run (\([0-9.]*\) s a step after the first)$/\1/p' "$OUT/probe.log")
 [ -n "$per_step" ] || { echo "gpu_int8.sh: no '(S s a step after the first)' in $OUT/probe.log" >&2; exit 3; }
 steps=$(awk -v b="$BUDGET" -v n="${#SEED_LIST[@]}" -v s="$per_step" -v m="$MULTIPLE" \
   'BEGIN { k = int(b / (n * (s > 0.001 ? s : 0.001)) / m) * m; print (k < m ? m : k) }')
 echo "steps $steps: $per_step s a step in the probe ($PROBE steps, the first left out), budget $BUDGET s for" \
   "${#SEED_LIST[@]} seed(s)" | tee "$OUT/steps.txt"
+keep "$OUT/steps.txt"
 for seed in "${SEED_LIST[@]}"; do
   run=int8_s$seed
   stage "$run" "${B[@]}" qat "${recipe[@]}" --steps "$steps" --seed "$seed" --match-count \
-    --export-size "${EXPORT:-480x640}" --out "$OUT/$run" || continue
-  stage "pack_$seed" tar -czf "$OUT/$run.tar.gz" -C "$OUT" "$run/export" "$run.log" steps.txt
+    --export-size "${EXPORT:-480x640}" --out "$OUT/$run" || { keep "$OUT/$run.log"; continue; }
+  stage "pack_$seed" tar -czf "$OUT/$run.tar.gz" -C "$OUT" "$run/export" "$run.log" steps.txt && keep "$OUT/$run.tar.gz"
 done
 exit $status
