@@ -19,21 +19,26 @@ from superpoint_dpu.quantize.qat import read_checkpoint  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_gpu_script_runs_every_stage_and_exports_each_variant(tmp_path, weights_path):
-    settings = {"DEVICE": "cpu", "SIZE": "48x64", "BATCH": "1", "HOMOGRAPHIES": "2", "EXPORT": "48x64", "AMP": "bf16"}
+def _run(script, out, settings, weights_path):
+    """tools/SCRIPT OUT <the TUM frames> with ``settings`` and the test weights; the stages of its times.txt."""
     env = {**os.environ, **settings, "SUPERPOINT_DPU": f"{sys.executable} -m superpoint_dpu"}
     env["SUPERPOINT_DPU_WEIGHTS"] = str(weights_path)
-    env.update({k: "1" for k in ("STEPS_FT", "STEPS4", "STEPS3", "STEPS424")})
-    out = tmp_path / "run"
     done = subprocess.run(
-        ["bash", str(ROOT / "tools" / "gpu_training.sh"), str(out), str(TUM[0].parent)],
+        ["bash", str(ROOT / "tools" / script), str(out), str(TUM[0].parent)],
         env=env,
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert done.returncode == 0, done.stdout + done.stderr
-    stages = [line.split()[1:3] for line in (out / "times.txt").read_text().splitlines()]
+    return [line.split()[1:3] for line in (out / "times.txt").read_text().splitlines()]
+
+
+def test_the_gpu_script_runs_every_stage_and_exports_each_variant(tmp_path, weights_path):
+    settings = {"DEVICE": "cpu", "SIZE": "48x64", "BATCH": "1", "HOMOGRAPHIES": "2", "EXPORT": "48x64", "AMP": "bf16"}
+    settings.update({k: "1" for k in ("STEPS_FT", "STEPS4", "STEPS3", "STEPS424")})
+    out = tmp_path / "run"
+    stages = _run("gpu_training.sh", out, settings, weights_path)
     assert stages == [[s, "rc=0"] for s in ("labels", "finetune", "int4", "int3", "int4-2-4")]
     assert (out / "fp32" / "superpoint_finetuned.pth").is_file()
     for bits in ("4", "3", "4-2-4"):
@@ -53,19 +58,9 @@ def test_the_gpu_script_needs_images(tmp_path):
 def test_the_int8_script_sizes_the_steps_from_its_probe_and_packs_each_seed(tmp_path, weights_path):
     settings = {"DEVICE": "cpu", "SIZE": "48x64", "IMAGE_SIZE": "48x64", "BATCH": "1", "EXPORT": "48x64"}
     settings.update({"SEEDS": "0 1", "BUDGET_S": "4", "PROBE_STEPS": "3", "STEP_MULTIPLE": "2"})
-    env = {**os.environ, **settings, "SUPERPOINT_DPU": f"{sys.executable} -m superpoint_dpu"}
-    env["SUPERPOINT_DPU_WEIGHTS"] = str(weights_path)
     out, results = tmp_path / "run", tmp_path / "results"
-    env["RESULTS"] = str(results)
-    done = subprocess.run(
-        ["bash", str(ROOT / "tools" / "gpu_int8.sh"), str(out), str(TUM[0].parent)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert done.returncode == 0, done.stdout + done.stderr
-    stages = [line.split()[1:3] for line in (out / "times.txt").read_text().splitlines()]
+    settings["RESULTS"] = str(results)
+    stages = _run("gpu_int8.sh", out, settings, weights_path)
     assert stages == [[s, "rc=0"] for s in ("probe", "int8_s0", "pack_0", "int8_s1", "pack_1")]
     per_step = re.search(r"\(([0-9.]+) s a step after the first\)", (out / "probe.log").read_text()).group(1)
     steps = max(2, int(4 / (2 * max(float(per_step), 0.001)) / 2) * 2)  # BUDGET_S / (seeds x s), whole 2s
